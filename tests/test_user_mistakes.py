@@ -189,10 +189,12 @@ def test_replay_refuses_earlier_results_and_overwrite_leaves_no_stale_comparison
     (["sim", "--no-render", "--video"], "--video writes the rendered frames, but the run is not rendered"),
     (["track", str(SAMPLE / "frames.csv"), "--hsv", str(SIM_HSV), "--frames", "5"], "--frames sets how many"),
     (["track", "synthetic", "--hsv", str(SIM_HSV), "--fps", "10"], "--fps: for videos and image folders"),
+    (["track", "0", "--hsv", str(SIM_HSV), "--fps", "10"], "0: --fps is for video files and image folders"),
+    (["track", "/dev/video7", "--hsv", str(SIM_HSV), "--dedupe", "on"], "/dev/video7: --dedupe is for video files"),
     (["replay", str(SAMPLE / "VIDEO"), "--hsv", str(SIM_HSV), "--kp", "0.3"],
      "--kp sets the controller, but without --calibration FILE or --pixel-scale MM_PER_PX no controller runs"),
 ], ids=["sim-kp-lqr", "sim-gains-place", "replay-kp-lqr", "run-kd-lqr", "run-sim-camera", "run-sim-host",
-        "sim-no-render-video", "track-frames", "track-synthetic-fps", "replay-video-kp-without-positions"])
+        "sim-no-render-video", "track-frames", "track-synthetic-fps", "track-camera-fps", "track-camera-dedupe", "replay-video-kp-without-positions"])
 def test_conflicting_or_ignored_flags_are_refused(cli, tmp_path, argv, needle):
     video = next(SAMPLE.glob("video.*"))      # the sample record's video, replayed as a plain video
     argv = [str(video) if a.endswith("/VIDEO") else a for a in argv]

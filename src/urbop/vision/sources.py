@@ -552,10 +552,14 @@ def open_source(spec: str, *, fps: float | None = None, dedupe: bool | str = "au
     text = str(spec).strip()
     if not text:
         raise SourceError("empty source: expected a video file, an image folder, a camera index or /dev/videoN")
-    if text.isdigit():
-        return CameraSource(int(text), camera_request)
-    if text.startswith("/dev/video"):
-        return CameraSource(text, camera_request)
+    if text.isdigit() or text.startswith("/dev/video"):
+        # A camera stamps every frame at capture and runs at the rate it is asked for: a rate
+        # or a repeat rule given for it would be silently ignored, so it is refused.
+        given = [f for f, on in (("--fps", fps is not None), ("--dedupe", dedupe != "auto")) if on]
+        if given:
+            raise SourceError(f"{text}: {' and '.join(given)} {'is' if len(given) == 1 else 'are'} for video files and image folders; a camera "
+                              f"stamps each frame at capture (set its rate with [camera] fps in the config)")
+        return CameraSource(int(text) if text.isdigit() else text, camera_request)
     p = Path(text)
     if not p.exists():
         raise SourceError(f"{p}: no such file or folder (expected a video file, an image folder, "
