@@ -8,6 +8,9 @@ import pytest
 
 from urbop.config import load_config
 from urbop.control.controller import make_controller
+from urbop.errors import RobotError, SafetyError
+from urbop.robot.arm import SAFETY_PROTECTIVE_STOP
+from urbop.robot.safety import EnvelopeLimits, SafetyEnvelope
 from urbop.sim.arm import SimArm
 from urbop.robot.run import home_geometry, run_loop
 from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
@@ -149,3 +152,45 @@ def test_a_camera_that_dies_mid_run_ends_the_run_and_stops_the_arm():
     assert res.reason == "error" and "stopped delivering frames" in res.error
     assert res.frames == 15 and arm.stopped
     assert ("error", {"message": "camera 0: the camera stopped delivering frames"}) in events
+
+
+class _CornerArm(SimArm):
+    """A twin arm whose safety verdicts on the envelope's corners are scripted: ur_rtde answers
+    False both for a pose outside the limits and for a command that did not complete."""
+
+    def __init__(self, home, answers, stop_on_false=False):
+        super().__init__(home)
+        self.answers, self.stop_on_false, self.asked = list(answers), stop_on_false, 0
+
+    def is_pose_within_safety_limits(self, pose):
+        self.asked += 1
+        ok = self.answers.pop(0) if self.answers else True
+        if not ok and self.stop_on_false:
+            self.safety_mode = SAFETY_PROTECTIVE_STOP
+        return ok
+
+
+@pytest.mark.parametrize("answers, stop, error, text", [
+    ([False, False], False, SafetyError, "is outside its safety limits"),
+    ([False], True, RobotError, "checking the envelope with the robot: protective stop"),
+], ids=["outside", "protective-stop"])
+def test_a_corner_the_robot_refuses_ends_the_run_before_anything_moves(answers, stop, error, text):
+    cfg = load_config(overrides=small_camera_overrides())
+    _, geom, _, src, cal, det = rig_setup(cfg)
+    arm = _CornerArm(HOME.copy(), answers, stop)
+    with pytest.raises(error, match=text):
+        run_loop(cfg, source=src, arm=arm, geometry=geom, detector=det, calibration=cal,
+                 controller=make_controller(cfg), duration_s=1.0)
+    assert arm.commands == []                  # nothing was commanded
+
+
+def test_a_corner_verdict_that_did_not_complete_is_asked_again():
+    """One False (the script was not ready in ur_rtde's 3 s on a starved machine), then the
+    true verdict: the run goes on."""
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    arm = _CornerArm(HOME.copy(), [False])
+    res = run_loop(cfg, source=src, arm=arm, geometry=geom, detector=det, calibration=cal,
+                   controller=make_controller(cfg), duration_s=0.3)
+    assert res.reason == "duration", res.error
+    assert arm.asked == len(SafetyEnvelope(EnvelopeLimits.from_config(cfg.limits), geom).extreme_poses()) + 1

@@ -126,6 +126,24 @@ def install_sigterm() -> Callable[[], None]:
     return lambda: signal.signal(signal.SIGTERM, old)
 
 
+def _check_corner_with_robot(arm: Arm, pose: np.ndarray, max_tilt_deg: float) -> None:
+    """The robot's own verdict on one corner of the envelope. ur_rtde answers False both when
+    the pose is outside the limits and when the command did not complete (the control script
+    not ready within its 3 s, a protective stop, the program not running), so a False is
+    looked into: a stopped arm is named as such, and a verdict is asked for once more before
+    the pose is called outside the limits (the same pose always gets the same answer)."""
+    for attempt in range(2):
+        if arm.is_pose_within_safety_limits(pose):
+            return
+        problem = arm.state().problem()
+        if problem:
+            raise RobotError(f"checking the envelope with the robot: {problem}")
+        if attempt == 0:
+            time.sleep(0.5)
+    raise SafetyError(f"the robot says the pose {np.round(pose, 4).tolist()} (a corner of the "
+                      f"+-{max_tilt_deg:g} deg envelope) is outside its safety limits")
+
+
 def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeometry,
              detector: BallDetector, calibration: PlateCalibration, controller: BallController,
              duration_s: float | None, dry_run: bool = False,
@@ -150,9 +168,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
     # robot's own safety limits.
     for pose in envelope.extreme_poses():
         envelope.check_pose(pose)
-        if not arm.is_pose_within_safety_limits(pose):
-            raise SafetyError(f"the robot says the pose {np.round(pose, 4).tolist()} (a corner of the "
-                              f"+-{cfg.limits.max_tilt_deg:g} deg envelope) is outside its safety limits")
+        _check_corner_with_robot(arm, pose, cfg.limits.max_tilt_deg)
     timing = StreamTiming.from_config(cfg.actuator, cfg.robot, cfg.camera.fps)
     mailbox = TiltMailbox()
     streamer = Streamer(arm, envelope, timing, mailbox, stale_frame_s=cfg.robot.stale_frame_s,
