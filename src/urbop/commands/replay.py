@@ -68,7 +68,11 @@ def _check_out(args: argparse.Namespace) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from urbop.record.reader import is_record
+    from urbop.record.rig import is_rig_record
 
+    if is_rig_record(args.source):      # the two-servo rig's records: commands/replay_rig.py
+        from urbop.commands.replay_rig import run_rig_replay
+        return run_rig_replay(args)
     if is_record(args.source):
         return _run_record(args)
     return _run_plain(args)

@@ -20,8 +20,8 @@ OUTPUTS = ("summary.json", "trajectory.csv", "trajectory.png")
 _NOT_ON_RIG = (("config", "--config (the rig reads --rig-file)"), ("latency", "--latency"),
                ("preset", "--preset (the UR3e paper's PID)"), ("mode", "--mode (the arm's streaming)"),
                ("rate_hz", "--rate-hz (the arm's target rate; the rig's is in the rig file)"),
-               ("phase", "--phase (the arm's pick-up)"), ("record", "--record (no rig records yet)"),
-               ("record_video", "--record-video"))
+               ("phase", "--phase (the arm's pick-up)"),
+               ("record_video", "--record-video (a rig record has no video: its sensor is a touch panel)"))
 
 
 def check_rig_args(args: argparse.Namespace) -> None:
@@ -74,25 +74,73 @@ def run_rig(args: argparse.Namespace) -> int:
                           f"(|x| < {half[0]:.0f} mm, |y| < {half[1]:.0f} mm)")
     duration = args.duration if args.duration is not None else (16.0 if scenario == "cart" else 10.0)
     out = args.out or default_out("sim")
-    check_outputs(out, OUTPUTS, args, command="sim")
-    result = run_rig_and_write(spec, out, controller=_controller(args), scenario=scenario,
+    record = getattr(args, "record", None)
+    check_outputs(out, OUTPUTS, args, record=record, command="sim")
+    result = run_rig_and_write(spec, out, record=record, controller=_controller(args), scenario=scenario,
                                start_m=(start_mm[0] / 1e3, start_mm[1] / 1e3), duration_s=duration,
                                seed=args.seed or 0, poles=args.poles)
     print_rig_summary(result, out)
-    return 0
+    if "record" in result.extra:
+        print(f"  {result.extra['record']}")
+    return 130 if result.interrupted else 0
 
 
-def run_rig_and_write(spec, out: Path, **kw: Any):
-    """Simulate the rig and write trajectory.csv, summary.json and trajectory.png into ``out``."""
+def run_rig_and_write(spec, out: Path, *, record: Path | None = None, **kw: Any):
+    """Simulate the rig and write trajectory.csv, summary.json and trajectory.png into ``out``;
+    with ``record``, a run record for ``urbop replay`` there (described in ``result.extra``)."""
     from urbop.runio import CsvRowWriter, write_json_atomic
     from urbop.sim.servo_rig.loop import RIG_COLUMNS, simulate_rig
 
     out.mkdir(parents=True, exist_ok=True)
-    with CsvRowWriter(out / "trajectory.csv", RIG_COLUMNS) as writer:
-        result = simulate_rig(spec, on_row=writer.write, **kw)
-    write_json_atomic(out / "summary.json", rig_summary(result, spec, kw))
+    rec = _open_record(spec, record, kw) if record is not None else None
+    terminated = {"by": ""}
+    restore = lambda: None  # noqa: E731
+    if rec is not None:
+        from urbop.commands.sim import _sigterm_interrupts
+
+        restore = _sigterm_interrupts(terminated)
+        rec.event("started", {"duration_s": kw.get("duration_s"), "seed": kw.get("seed")}, 0.0)
+    try:
+        with CsvRowWriter(out / "trajectory.csv", RIG_COLUMNS) as writer:
+            result = simulate_rig(spec, on_row=writer.write, on_step=rec.step if rec is not None else None, **kw)
+        summary = rig_summary(result, spec, kw)
+        summary["interrupted"] = result.interrupted
+        write_json_atomic(out / "summary.json", summary)
+        if rec is not None:
+            if result.fell_off:
+                rec.event("ball fell off", {}, result.fell_off_at_s)
+            reason = (terminated["by"] or "interrupted") if result.interrupted else (
+                "fell off" if result.fell_off else "duration")
+            rec.event("stopped", {"reason": reason}, result.duration_s)
+            rec.close(summary, complete=not result.interrupted, end_reason=reason)
+            result.extra["record"] = rec.describe()
+    finally:
+        restore()
+        if rec is not None and not rec.closed:
+            # An exception is on its way out: the record says so and stays readable.
+            import sys
+            exc = sys.exc_info()[1]
+            rec.close(complete=False, end_reason=f"error: {exc}" if exc else "error")
     _plot(result, spec, out / "trajectory.png")
     return result
+
+
+def _open_record(spec, folder: Path, kw: dict[str, Any]):
+    """The rig record's writer, with what a replay needs to rebuild the run's controller."""
+    from urbop.record.rig import RigRecordWriter
+    from urbop.sim.servo_rig.control import RigController
+    from urbop.sim.servo_rig.loop import CART_DROPOUT
+
+    controller = kw.get("controller", "place")
+    ball_k = kw.get("ball_k", 5.0 / 7.0)
+    ctl = RigController(controller, spec, poles=kw.get("poles"), k=ball_k)
+    scenario = kw.get("scenario", "release")
+    drops = list(kw.get("dropouts", ())) + ([CART_DROPOUT] if scenario == "cart" else [])
+    run = {"controller": controller, "poles": list(ctl.poles) if controller == "place" else None,
+           "ball_k": ball_k, "scenario": scenario,
+           "start_m": list(kw["start_m"]) if scenario == "release" else [0.0, 0.0],
+           "duration_s": kw.get("duration_s"), "seed": kw.get("seed", 0), "dropouts": [list(d) for d in drops]}
+    return RigRecordWriter(folder, spec=spec, run=run, controller=ctl.describe())
 
 
 def rig_summary(result, spec, kw: dict[str, Any]) -> dict[str, Any]:
@@ -161,7 +209,8 @@ def print_rig_summary(result, out: Path) -> None:
     m = result.metrics
     c = result.controller
     print(f"urbop sim --rig servo-4bar: {result.scenario}, {result.duration_s:.1f} s simulated in "
-          f"{result.wall_time_s:.1f} s ({c['type']}, {c['control_rate_hz']:g} Hz)")
+          f"{result.wall_time_s:.1f} s ({c['type']}, {c['control_rate_hz']:g} Hz)"
+          + ("   INTERRUPTED" if result.interrupted else ""))
     print("  gains (SI): " + ", ".join(f"{k} {v:.4g}" for k, v in c["gains"].items())
           + (f"  (poles {c['poles']})" if "poles" in c else ""))
     if result.fell_off:

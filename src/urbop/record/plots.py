@@ -13,19 +13,24 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+PLATE_AND_COMMANDS = (("x_m", "plate x", 1e3, "mm"), ("y_m", "plate y", 1e3, "mm"),
+                      ("cmd_tilt_x_rad", "tilt_x command", float(np.degrees(1.0)), "deg"),
+                      ("cmd_tilt_y_rad", "tilt_y command", float(np.degrees(1.0)), "deg"))
+
+
 def compare_plot(path: str | Path, rows: Sequence[dict[str, Any]], *, title: str = "",
-                 notes: Sequence[str] = ()) -> None:
-    """``rows`` are compare.csv rows (``rec_*``/``new_*`` per compared field, ``same``)."""
+                 notes: Sequence[str] = (),
+                 fields: Sequence[tuple[str, str, float, str]] = PLATE_AND_COMMANDS) -> None:
+    """``rows`` are compare.csv rows (``rec_*``/``new_*`` per compared field, ``same``);
+    ``fields``: the four panels, (field, label, scale, unit)."""
     t = np.array([r["t_s"] for r in rows], dtype=np.float64)
 
     def col(name: str, scale: float = 1.0) -> np.ndarray:
         return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows], dtype=np.float64) * scale
 
     differs = np.array([not r["same"] for r in rows], dtype=bool)
-    fig, axes = plt.subplots(4, 1, figsize=(11, 9), sharex=True, constrained_layout=True)
-    for ax, key, label, scale, unit in ((axes[0], "x_m", "plate x", 1e3, "mm"), (axes[1], "y_m", "plate y", 1e3, "mm"),
-                                        (axes[2], "cmd_tilt_x_rad", "tilt_x command", np.degrees(1.0), "deg"),
-                                        (axes[3], "cmd_tilt_y_rad", "tilt_y command", np.degrees(1.0), "deg")):
+    fig, axes = plt.subplots(len(fields), 1, figsize=(11, 9), sharex=True, constrained_layout=True)
+    for ax, (key, label, scale, unit) in zip(axes, fields):
         rec, new = col(f"rec_{key}", scale), col(f"new_{key}", scale)
         ax.plot(t, rec, color="tab:blue", lw=2.2, alpha=0.6, label="recorded", drawstyle="steps-post")
         ax.plot(t, new, color="tab:red", lw=0.9, ls="--", label="recomputed", drawstyle="steps-post")

@@ -162,6 +162,13 @@ class RigController:
         self.cmd = out
         return (out[0], out[1])
 
+    def state(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Per axis the filter's ``(x m, v m/s, d m/s^2)`` (NaN before the first reading)."""
+        if self.filters[0].x is None:
+            return ((math.nan,) * 3, (math.nan,) * 3)  # type: ignore[return-value]
+        a, b = (tuple(float(v) for v in f.x) for f in self.filters)  # type: ignore[union-attr]
+        return a, b  # type: ignore[return-value]
+
     def estimate(self) -> XY:
         if self.filters[0].x is None:
             return (math.nan, math.nan)

@@ -35,6 +35,16 @@ from urbop.sim.servo_rig.rigfile import RigSpec
 SCENARIOS = ("release", "push", "cart")
 RIG_COLUMNS = SIM_COLUMNS + ("servo_x_count", "servo_y_count", "base_tilt_x_rad", "base_tilt_y_rad",
                              "base_accel_x_mps2", "base_accel_y_mps2")
+# What the rig's loop sees and does at each control period (a run record's steps.csv): the
+# touch-panel reading (None on a dropout: ``found`` 0 and why), the tilt the encoders report
+# (the controller's exact inputs), the filter's state and the command (its outputs), the
+# servo counts, and the truth (ball, plate, base).
+RIG_STEP_COLUMNS = ("frame", "t_s", "found", "no_contact", "panel_x_m", "panel_y_m",
+                    "tilt_read_x_rad", "tilt_read_y_rad", "est_x_m", "est_y_m", "est_vx_mps", "est_vy_mps",
+                    "est_bias_x_mps2", "est_bias_y_mps2", "bridging", "cmd_tilt_x_rad", "cmd_tilt_y_rad",
+                    "goal_x_count", "goal_y_count", "servo_x_count", "servo_y_count",
+                    "true_x_m", "true_y_m", "true_vx_mps", "true_vy_mps", "plate_tilt_x_rad", "plate_tilt_y_rad",
+                    "base_tilt_x_rad", "base_tilt_y_rad", "base_accel_x_mps2", "base_accel_y_mps2")
 PUSH_AT_S = 1.0
 PUSH_MPS = 0.6         # per axis: with the default poles the ball travels about 11 cm
 PHYSICS_DT_S = 1e-3
@@ -72,18 +82,46 @@ class RigResult:
     dropout_cmd_step_rad: float | None  # the same, through dropouts until the law is caught up with
     law_cmd_step_rad: float       # the same, outside dropouts (the law's own steps: motion, noise)
     servo_step_rad: float         # the plate tilt the servos surely follow in one period
+    interrupted: bool = False     # Ctrl-C (or SIGTERM made one) stopped it; rows up to there
     extra: dict[str, Any] = field(default_factory=dict)
 
     def column(self, name: str) -> np.ndarray:
         return np.array([r[name] for r in self.rows], dtype=float)
 
 
+def _step_row(frame: int, t: float, reading, tilt_read, ctl: RigController, cmd, servos, ball, tilt,
+              base_tilt, base_acc, panel: TouchPanel) -> dict[str, Any]:
+    """One control period as :data:`RIG_STEP_COLUMNS` (SI; NaN where there is no value)."""
+    st = ctl.state()
+    why = ""
+    if reading is None:
+        why = "contact lost" if panel.on_panel(ball[0], ball[1]) else "off panel"
+    nan = math.nan
+    return {"frame": frame, "t_s": t, "found": int(reading is not None), "no_contact": why,
+            "panel_x_m": reading[0] if reading is not None else nan,
+            "panel_y_m": reading[1] if reading is not None else nan,
+            "tilt_read_x_rad": tilt_read[0], "tilt_read_y_rad": tilt_read[1],
+            "est_x_m": st[0][0], "est_y_m": st[1][0], "est_vx_mps": st[0][1], "est_vy_mps": st[1][1],
+            "est_bias_x_mps2": st[0][2], "est_bias_y_mps2": st[1][2], "bridging": int(ctl.bridging),
+            "cmd_tilt_x_rad": cmd[0], "cmd_tilt_y_rad": cmd[1],
+            "goal_x_count": servos[0].goal_count, "goal_y_count": servos[1].goal_count,
+            "servo_x_count": servos[0].read_count, "servo_y_count": servos[1].read_count,
+            "true_x_m": ball[0], "true_y_m": ball[1], "true_vx_mps": ball[2], "true_vy_mps": ball[3],
+            "plate_tilt_x_rad": tilt[0], "plate_tilt_y_rad": tilt[1],
+            "base_tilt_x_rad": base_tilt[0], "base_tilt_y_rad": base_tilt[1],
+            "base_accel_x_mps2": base_acc[0], "base_accel_y_mps2": base_acc[1]}
+
+
 def simulate_rig(spec: RigSpec, *, controller: str = "place", scenario: str = "release",
                  start_m: tuple[float, float] = (0.08, 0.0), duration_s: float = 10.0, seed: int = 0,
                  poles: tuple[float, float] | None = None, ball_k: float = 5.0 / 7.0,
                  dropouts: tuple[tuple[float, float], ...] = (), steady_window_s: float = 2.0,
-                 on_row: Callable[[dict[str, float]], None] | None = None) -> RigResult:
-    """Run the rig's closed loop; ``start_m`` is used by the release scenario only."""
+                 on_row: Callable[[dict[str, float]], None] | None = None,
+                 on_step: Callable[[dict[str, Any]], None] | None = None) -> RigResult:
+    """Run the rig's closed loop; ``start_m`` is used by the release scenario only.
+
+    ``on_row`` gets each trajectory.csv row, ``on_step`` each control period's
+    :data:`RIG_STEP_COLUMNS` (a run record). Ctrl-C ends the run early (``interrupted``)."""
     if scenario not in SCENARIOS:
         raise ValueError(f"scenario {scenario!r}: expected one of {', '.join(SCENARIOS)}")
     wall0 = time.perf_counter()
@@ -110,54 +148,61 @@ def simulate_rig(spec: RigSpec, *, controller: str = "place", scenario: str = "r
     fell_at = None
     pushed = scenario != "push"
     frame = 0
-    for i in range(n):
-        t = i * dt
-        if not pushed and t >= PUSH_AT_S:
-            ball = (ball[0], ball[1], ball[2] + PUSH_MPS, ball[3] + PUSH_MPS)
-            pushed = True
-        base_tilt, base_acc = cart_base(t) if scenario == "cart" else ((0.0, 0.0), (0.0, 0.0))
-        if i % steps_per_ctl == 0:
-            reading = panel.read(t, ball[0], ball[1])
-            tilt_read = (servos[0].tilt_read, servos[1].tilt_read)
-            was_bridging = ctl.bridging
-            cmd = ctl.update(t, reading, tilt_read)
-            if prev_cmd is not None:
-                d_cmd = max(abs(cmd[0] - prev_cmd[0]), abs(cmd[1] - prev_cmd[1]))
-                max_step = max(max_step, d_cmd)
-                if was_bridging or ctl.bridging:
-                    drop_step = max(drop_step, d_cmd)
-                else:
-                    free_step = max(free_step, d_cmd)
-            prev_cmd = cmd
-            for s, c in zip(servos, cmd):
-                s.goal_count = s.counts_for_tilt(c)
-            est = ctl.estimate()
-            row = {c: math.nan for c in RIG_COLUMNS}
-            row.update({"frame": frame, "t_s": t, "ball_x_m": ball[0], "ball_y_m": ball[1],
-                        "ball_vx_mps": ball[2], "ball_vy_mps": ball[3], "est_x_m": est[0], "est_y_m": est[1],
-                        "tilt_x_rad": prev_tilt[0] + base_tilt[0], "tilt_y_rad": prev_tilt[1] + base_tilt[1],
-                        "cmd_tilt_x_rad": cmd[0], "cmd_tilt_y_rad": cmd[1], "found": int(reading is not None),
-                        "setpoint_x_m": 0.0, "setpoint_y_m": 0.0,
-                        "servo_x_count": servos[0].read_count, "servo_y_count": servos[1].read_count,
-                        "base_tilt_x_rad": base_tilt[0], "base_tilt_y_rad": base_tilt[1],
-                        "base_accel_x_mps2": base_acc[0], "base_accel_y_mps2": base_acc[1]})
-            rows.append(row)
-            if on_row is not None:
-                on_row(row)
-            frame += 1
-        for s in servos:
-            s.step(dt)
-        tilt = [s.tilt for s in servos]
-        rate = [(a - b) / dt for a, b in zip(tilt, prev_tilt)]
-        accel = [(a - b) / dt for a, b in zip(rate, prev_rate)]
-        base_rate = [(a - b) / dt for a, b in zip(base_tilt, prev_base)]
-        ball = ball_step(ball, (tilt[0] + base_tilt[0], tilt[1] + base_tilt[1]),
-                         (rate[0] + base_rate[0], rate[1] + base_rate[1]), (accel[0], accel[1]),
-                         base_acc, dt, p, spec.pivot_offset_m)
-        prev_tilt, prev_rate, prev_base = tilt, rate, base_tilt
-        if not plant.on_plate(ball, p):
-            fell_at = t + dt
-            break
+    interrupted = False
+    try:
+        for i in range(n):
+            t = i * dt
+            if not pushed and t >= PUSH_AT_S:
+                ball = (ball[0], ball[1], ball[2] + PUSH_MPS, ball[3] + PUSH_MPS)
+                pushed = True
+            base_tilt, base_acc = cart_base(t) if scenario == "cart" else ((0.0, 0.0), (0.0, 0.0))
+            if i % steps_per_ctl == 0:
+                reading = panel.read(t, ball[0], ball[1])
+                tilt_read = (servos[0].tilt_read, servos[1].tilt_read)
+                was_bridging = ctl.bridging
+                cmd = ctl.update(t, reading, tilt_read)
+                if prev_cmd is not None:
+                    d_cmd = max(abs(cmd[0] - prev_cmd[0]), abs(cmd[1] - prev_cmd[1]))
+                    max_step = max(max_step, d_cmd)
+                    if was_bridging or ctl.bridging:
+                        drop_step = max(drop_step, d_cmd)
+                    else:
+                        free_step = max(free_step, d_cmd)
+                prev_cmd = cmd
+                for s, c in zip(servos, cmd):
+                    s.goal_count = s.counts_for_tilt(c)
+                est = ctl.estimate()
+                row = {c: math.nan for c in RIG_COLUMNS}
+                row.update({"frame": frame, "t_s": t, "ball_x_m": ball[0], "ball_y_m": ball[1],
+                            "ball_vx_mps": ball[2], "ball_vy_mps": ball[3], "est_x_m": est[0], "est_y_m": est[1],
+                            "tilt_x_rad": prev_tilt[0] + base_tilt[0], "tilt_y_rad": prev_tilt[1] + base_tilt[1],
+                            "cmd_tilt_x_rad": cmd[0], "cmd_tilt_y_rad": cmd[1], "found": int(reading is not None),
+                            "setpoint_x_m": 0.0, "setpoint_y_m": 0.0,
+                            "servo_x_count": servos[0].read_count, "servo_y_count": servos[1].read_count,
+                            "base_tilt_x_rad": base_tilt[0], "base_tilt_y_rad": base_tilt[1],
+                            "base_accel_x_mps2": base_acc[0], "base_accel_y_mps2": base_acc[1]})
+                rows.append(row)
+                if on_row is not None:
+                    on_row(row)
+                if on_step is not None:
+                    on_step(_step_row(frame, t, reading, tilt_read, ctl, cmd, servos, ball, prev_tilt,
+                                      base_tilt, base_acc, panel))
+                frame += 1
+            for s in servos:
+                s.step(dt)
+            tilt = [s.tilt for s in servos]
+            rate = [(a - b) / dt for a, b in zip(tilt, prev_tilt)]
+            accel = [(a - b) / dt for a, b in zip(rate, prev_rate)]
+            base_rate = [(a - b) / dt for a, b in zip(base_tilt, prev_base)]
+            ball = ball_step(ball, (tilt[0] + base_tilt[0], tilt[1] + base_tilt[1]),
+                             (rate[0] + base_rate[0], rate[1] + base_rate[1]), (accel[0], accel[1]),
+                             base_acc, dt, p, spec.pivot_offset_m)
+            prev_tilt, prev_rate, prev_base = tilt, rate, base_tilt
+            if not plant.on_plate(ball, p):
+                fell_at = t + dt
+                break
+    except KeyboardInterrupt:
+        interrupted = True
     t0 = PUSH_AT_S if scenario == "push" else 0.0
     t_arr = np.array([r["t_s"] for r in rows])
     sel = t_arr >= t0 - 1e-12
@@ -168,5 +213,6 @@ def simulate_rig(spec: RigSpec, *, controller: str = "place", scenario: str = "r
                      fell_off=fell_at is not None, fell_off_at_s=fell_at,
                      duration_s=rows[-1]["t_s"] if rows else 0.0, wall_time_s=time.perf_counter() - wall0,
                      t0_s=t0, max_cmd_step_rad=max_step,
-                     dropout_cmd_step_rad=drop_step if drops else None, law_cmd_step_rad=free_step, servo_step_rad=follow / spec.control_rate_hz,
+                     dropout_cmd_step_rad=drop_step if drops else None, law_cmd_step_rad=free_step,
+                     servo_step_rad=follow / spec.control_rate_hz, interrupted=interrupted,
                      extra={"peak_distance_m": float(np.max(np.hypot(err[:, 0], err[:, 1]))) if len(err) else 0.0})

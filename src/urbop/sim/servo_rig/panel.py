@@ -26,8 +26,11 @@ class TouchPanel:
         self.dropouts = tuple(dropouts)
         self.rng = rng
 
+    def on_panel(self, x: float, y: float) -> bool:
+        return abs(x) <= self.half[0] and abs(y) <= self.half[1]
+
     def in_contact(self, t_s: float, x: float, y: float) -> bool:
-        if abs(x) > self.half[0] or abs(y) > self.half[1]:
+        if not self.on_panel(x, y):
             return False
         return not any(t0 <= t_s < t1 for t0, t1 in self.dropouts)
 

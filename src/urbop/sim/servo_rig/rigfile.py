@@ -140,3 +140,52 @@ def load_rig(path: Path | None = None) -> RigSpec:
         pid=_nums("control.pid", c["pid"], 3, positive=False),  # type: ignore[arg-type]
         bias_sigma_mps2=_num("control.bias_sigma_mps2", c["bias_sigma_mps2"], positive=False),
         lost_after_s=_num("control.lost_after_s", c["lost_after_s"]), source=str(path))
+
+
+# -- exact SI form (run records) -----------------------------------------------------------------
+_TUPLES = {"panel_size_m": 2, "panel_resolution_m": 2, "poles": 2, "lqr_q": 2, "pid": 3}
+_INTS = ("branch", "inverse_branch", "counts_per_rev")
+
+
+def spec_to_dict(spec: RigSpec) -> dict[str, Any]:
+    """The spec in SI, as JSON-ready values that read back bit for bit (floats by ``repr``)."""
+    from dataclasses import asdict
+
+    d = asdict(spec)
+    for k, n in _TUPLES.items():
+        d[k] = list(d[k])
+    return d
+
+
+def spec_from_dict(d: Any, where: str) -> RigSpec:
+    """The inverse of :func:`spec_to_dict`; a :class:`ConfigError` naming the first wrong key."""
+    from dataclasses import fields
+
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: expected a JSON object of the rig's settings")
+    names = [f.name for f in fields(RigSpec)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (a record of another urbop version?)")
+    missing = [n for n in names if n not in d and n != "source"]
+    if missing:
+        raise ConfigError(f"{where}: missing key {missing[0]!r}")
+    lk = d["linkage"]
+    if not isinstance(lk, dict) or set(lk) != {"L", "Lc", "Ls", "h"}:
+        raise ConfigError(f"{where}: linkage = {lk!r}: expected L, Lc, Ls and h in metres")
+    kw: dict[str, Any] = {"linkage": Linkage(**{k: _num(f"{where}: linkage.{k}", v, positive=k != "h")
+                                                for k, v in lk.items()})}
+    for n in names:
+        if n in ("linkage", "source"):
+            continue
+        v = d[n]
+        if n in _TUPLES:
+            kw[n] = _nums(f"{where}: {n}", v, _TUPLES[n], positive=False)
+        elif n in _INTS:
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ConfigError(f"{where}: {n} = {v!r}: expected an integer")
+            kw[n] = v
+        else:
+            kw[n] = _num(f"{where}: {n}", v, positive=False)
+    kw["source"] = str(d.get("source", ""))
+    return RigSpec(**kw)
