@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local worker processes (default: cores)")
     p.add_argument("--resume", action="store_true", help="continue the stopped sweep in --out")
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/sweep-<time>)")
+    from urbop.commands.sweep_rig import add_rig_flags
+    add_rig_flags(p)          # --rig servo-4bar: commands/sweep_rig.py
     p.set_defaults(func=run)
 
 
@@ -64,7 +66,12 @@ def _check_out(out: Path, resume: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from urbop.commands.sweep_rig import check_not_rig_flags, run_rig_sweep
     from urbop.experiments.sweep import PID_KEYS, make_plan, parse_set, parse_starts
+
+    if getattr(args, "rig", None) == "servo-4bar":
+        return run_rig_sweep(args)
+    check_not_rig_flags(args)
 
     if args.seeds is not None and args.seeds < 1:
         raise ConfigError("--seeds must be at least 1")

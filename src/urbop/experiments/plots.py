@@ -34,10 +34,9 @@ def one_param_trials(plan: SweepPlan, which: int, start_index: int = 0, seed: in
     """Trials along parameter ``which`` with the others at their middle grid value, from one
     start and seed (in grid order)."""
     mids = [p.values_si[len(p.values_si) // 2] for p in plan.params]
-    start = plan.starts_mm[start_index]
     out = []
     for t in plan.trials:
-        if t.start_mm != start or t.seed != seed:
+        if plan.case_index(t) != start_index or t.seed != seed:
             continue
         if all(j == which or math.isclose(t.values[j], mids[j]) for j in range(len(plan.params))):
             out.append(t)
@@ -59,7 +58,7 @@ def plot_time(path: Path, plan: SweepPlan, traces: dict[int, np.ndarray], which:
         c = cmap(k / max(1, len(trials) - 1))
         axes[0].plot(tr[:, 0], tr[:, 1] * 1e3, color=c, lw=1.1, label=_fmt(p, t.values[which]))
         axes[1].plot(tr[:, 0], tr[:, 2] * 1e3, color=c, lw=1.1)
-    hx, hy = plan.cfg.plate.size_x_m * 500, plan.cfg.plate.size_y_m * 500
+    hx, hy = plan.plate_half_mm
     for ax, lim, name in ((axes[0], hx, "x"), (axes[1], hy, "y")):
         ax.axhspan(-10, 10, color="tab:green", alpha=0.12, lw=0)
         ax.axhline(lim, color="k", lw=0.6, ls=":")
@@ -68,9 +67,8 @@ def plot_time(path: Path, plan: SweepPlan, traces: dict[int, np.ndarray], which:
         ax.set_ylabel(f"ball {name} (mm)")
         ax.grid(alpha=0.3)
     axes[1].set_xlabel("time (s)")
-    axes[1].set_xlim(0, plan.cfg.sim.duration_s)
-    s = plan.starts_mm[start_index]
-    axes[0].set_title(f"{title}\nfrom ({s[0]:g}, {s[1]:g}) mm, seed 0; green: 1 cm band, dotted: plate edge",
+    axes[1].set_xlim(0, plan.duration_s)
+    axes[0].set_title(f"{title}\n{plan.case_label(start_index)}, seed 0; green: 1 cm band, dotted: plate edge",
                       fontsize=10)
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside right upper", title=_label(p),
                fontsize=8, title_fontsize=8, ncol=1 if len(trials) <= 20 else 2)
@@ -89,7 +87,7 @@ def plot_paths(path: Path, plan: SweepPlan, traces: dict[int, np.ndarray], which
     values = sorted({t.values[which] for ts in per_start for t in ts})
     cmap = plt.get_cmap("viridis")
     fig, ax = plt.subplots(figsize=(10, 6.5), constrained_layout=True)
-    hx, hy = plan.cfg.plate.size_x_m * 500, plan.cfg.plate.size_y_m * 500
+    hx, hy = plan.plate_half_mm
     ax.add_patch(plt.Rectangle((-hx, -hy), 2 * hx, 2 * hy, fill=False, color="k", lw=1))
     ax.add_patch(plt.Circle((0, 0), 10, fill=False, color="tab:green", lw=1, ls="--"))
     seen = set()
@@ -144,7 +142,7 @@ def plot_heatmap(path: Path, plan: SweepPlan, summary: Sequence[dict], i: int = 
     fig, ax = plt.subplots(figsize=(9.5, 6.5), constrained_layout=True)
     cmap = plt.get_cmap("viridis_r").copy()
     cmap.set_bad("0.85")
-    im = ax.imshow(grid, origin="lower", cmap=cmap, aspect="auto", vmin=0, vmax=plan.cfg.sim.duration_s)
+    im = ax.imshow(grid, origin="lower", cmap=cmap, aspect="auto", vmin=0, vmax=plan.duration_s)
     for k, pts in marks.items():
         if pts:
             m, c, lab = MARKERS[k]
@@ -155,8 +153,8 @@ def plot_heatmap(path: Path, plan: SweepPlan, summary: Sequence[dict], i: int = 
     ax.set_ylabel(_label(pj))
     n_runs = len(plan.starts_mm) * len(plan.seeds)
     ax.set_title(f"median settling time to 1 cm over {n_runs} runs per cell "
-                 f"({len(plan.starts_mm)} starts x {len(plan.seeds)} seeds);\ngrey: not all runs settled "
-                 f"(in the band for the whole last {plan.cfg.sim.steady_window_s:g} s)", fontsize=10)
+                 f"({len(plan.starts_mm)} {plan.case_noun} x {len(plan.seeds)} seeds);\ngrey: not all runs settled "
+                 f"(in the band for the whole last {plan.steady_window_s:g} s)", fontsize=10)
     fig.colorbar(im, ax=ax, label="settling time (s)")
     if any(marks.values()):
         fig.legend(loc="outside lower center", ncol=4, fontsize=8)

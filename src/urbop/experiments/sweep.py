@@ -200,6 +200,44 @@ class SweepPlan:
                            "starts": self.starts_mm, "seeds": self.seeds}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
+    # What run_sweeps and the plots ask of a plan; the two-servo rig's plan
+    # (experiments/rig_sweep.py) answers the same for its trials.
+    @property
+    def runner(self) -> Callable:
+        """The top-level function a worker runs on one chunk."""
+        return run_chunk
+
+    def chunks(self, items: Sequence[tuple[Any, TrialSpec]], workers: int) -> list:
+        return chunks(items, workers)
+
+    def columns(self) -> list[str]:
+        return columns(self)
+
+    def result_row(self, trial: Trial, metrics: dict) -> dict:
+        return result_row(self, trial, metrics)
+
+    def case_index(self, trial: Trial) -> int:
+        """Which of ``starts_mm`` the trial starts from."""
+        return self.starts_mm.index(trial.start_mm)
+
+    def case_label(self, k: int) -> str:
+        s = self.starts_mm[k]
+        return f"from ({s[0]:g}, {s[1]:g}) mm"
+
+    case_noun = "starts"
+
+    @property
+    def plate_half_mm(self) -> tuple[float, float]:
+        return (self.cfg.plate.size_x_m * 500.0, self.cfg.plate.size_y_m * 500.0)
+
+    @property
+    def duration_s(self) -> float:
+        return self.cfg.sim.duration_s
+
+    @property
+    def steady_window_s(self) -> float:
+        return self.cfg.sim.steady_window_s
+
 
 def make_plan(cfg: Config, params: Sequence[Param], starts_mm: Sequence[tuple[float, float]],
               n_seeds: int, *, phase_s: float | None = None) -> SweepPlan:
@@ -338,7 +376,7 @@ def _prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
                                   "starts_mm": [list(s) for s in plan.starts_mm], "seeds": len(plan.seeds),
                                   "version": urbop.__version__})
     with open(results_path, "w", newline="", encoding="utf-8") as f:
-        csv.writer(f).writerow(columns(plan))
+        csv.writer(f).writerow(plan.columns())
     return set()
 
 
@@ -356,17 +394,20 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
     done_sets = [_prepare(plan, out, r) for (plan, out), r in zip(sweeps, resumes)]
     items = [((k, t.index), plan.spec(t)) for k, ((plan, _), done) in enumerate(zip(sweeps, done_sets))
              for t in plan.trials if t.index not in done]
+    plan0 = sweeps[0][0]
+    if any(type(plan) is not type(plan0) for plan, _ in sweeps):
+        raise ValueError("sweeps run together must be of one kind (one chunker and runner)")
     total = sum(len(plan.trials) for plan, _ in sweeps)
     n_done = sum(len(d) for d in done_sets)
     if progress:
         progress(n_done, total)
     by_index = [{t.index: t for t in plan.trials} for plan, _ in sweeps]
-    cols = [columns(plan) for plan, _ in sweeps]
+    cols = [plan.columns() for plan, _ in sweeps]
     interrupted = False
     eng = make_engine(engine, address=address, jobs=jobs)
     files = [open(out / "results.csv", "a", newline="", encoding="utf-8") for _, out in sweeps]
     try:
-        for results in eng.map_unordered(run_chunk, chunks(items, eng.workers)):
+        for results in eng.map_unordered(plan0.runner, plan0.chunks(items, eng.workers)):
             for k, (plan, out) in enumerate(sweeps):
                 mine = [(i, m, tr) for (kk, i), m, tr in results if kk == k]
                 if not mine:
@@ -376,7 +417,7 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
                 np.savez_compressed(out / "traces" / f"trials-{first:06d}.npz", index=np.array([i for i, _, _ in mine]),
                                     **{f"t{i}": tr for i, _, tr in mine})
                 buf = io.StringIO()
-                csv.writer(buf).writerows([[_cell(result_row(plan, by_index[k][i], m).get(c)) for c in cols[k]]
+                csv.writer(buf).writerows([[_cell(plan.result_row(by_index[k][i], m).get(c)) for c in cols[k]]
                                            for i, m, _ in mine])
                 files[k].write(buf.getvalue())   # one write: an interrupt lands before or after it
                 files[k].flush()
