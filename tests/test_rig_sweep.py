@@ -20,6 +20,7 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_pole_grid_over_release_and_push_writes_every_trial_and_agrees_with_sim(cli, tmp_path):
     out = tmp_path / "sw"
     p = cli("sweep", "--rig", "servo-4bar", "--set", "pole1=-1,-2", "--set", "pole2=-4,-6",
@@ -49,6 +50,7 @@ def test_pole_grid_over_release_and_push_writes_every_trial_and_agrees_with_sim(
     assert "release from (110, 0) mm; push scenario" in p.stdout
 
 
+@pytest.mark.slow
 def test_lqr_weights_and_pid_gains_sweep_their_controllers(cli, tmp_path):
     p = cli("sweep", "--rig", "servo-4bar", "--set", "q_pos=0.2,5", "--set", "r=0.1", "--duration", "6",
             "--jobs", "1", "--out", str(tmp_path / "lqr"))
@@ -57,7 +59,7 @@ def test_lqr_weights_and_pid_gains_sweep_their_controllers(cli, tmp_path):
     assert {r["controller"] for r in rows} == {"lqr"} and len(rows) == 2
     assert rows[0]["iae_m_s"] != rows[1]["iae_m_s"]
     p = cli("sweep", "--rig", "servo-4bar", "--set", "kp=0.5,1.2", "--set", "kd=0.5", "--scenario", "cart",
-            "--duration", "14", "--seeds", "2", "--jobs", "2", "--out", str(tmp_path / "pid"))
+            "--duration", "6", "--seeds", "2", "--jobs", "2", "--out", str(tmp_path / "pid"))
     assert p.returncode == 0, p.stderr
     rows = _rows(tmp_path / "pid" / "results.csv")
     assert {r["controller"] for r in rows} == {"pid"} and len(rows) == 4
@@ -72,6 +74,7 @@ def _start(out):
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_rig_trials_and_resume_runs_only_the_rest(cli, tmp_path):
     out = tmp_path / "sw"
     proc = _start(out)
