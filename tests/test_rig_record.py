@@ -193,6 +193,21 @@ def test_flags_that_mean_nothing_for_a_rig_record_are_refused(capsys, tmp_path, 
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_a_record_whose_run_died_replays_with_partial(capsys, tmp_path, fresh):
+    def die(d):
+        _meta(d, closed=False)
+        text = (d / "steps.csv").read_text()
+        (d / "steps.csv").write_text(text[:-20])          # the last row cut by the crash
+    d = _broken(tmp_path, fresh, die)
+    code, out, err = run_main(capsys, "replay", d, "--partial", "--compare", "--no-plots", "--out", tmp_path / "o")
+    assert code == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["frames"] == 699 and s["compare"]["identical"]
+    assert "partial: " in out and "closed = false" in out and "cut by the crash" in out
+    code, out, err = run_main(capsys, "replay", d, "--max-frames", "0", "--out", tmp_path / "z", "--partial")
+    assert code == 2 and "nothing to replay" in err and len(err.strip().splitlines()) == 1
+
+
 def test_a_rig_record_replays_through_another_controller(capsys, tmp_path, fresh):
     code, out, err = run_main(capsys, "replay", fresh / "rec", "--kp", "2.0", "--compare", "--no-plots",
                               "--out", tmp_path / "o")
@@ -206,7 +221,7 @@ def test_a_rig_record_replays_through_another_controller(capsys, tmp_path, fresh
     assert c["max_abs_difference"]["est_x_m"] == 0.0 and c["max_abs_difference"]["cmd_tilt_x_rad"] > 1e-3
 
 
-def test_the_rig_record_is_refused_where_the_uR3e_flags_would_not_apply(cli, tmp_path):
+def test_sim_rig_record_refuses_a_video_codec_and_a_used_folder(cli, tmp_path):
     p = cli("sim", "--rig", "servo-4bar", "--record", str(tmp_path / "r"), "--record-video", "ffv1",
             "--out", str(tmp_path / "o"))
     assert p.returncode == 2 and "--record-video (a rig record has no video" in p.stderr

@@ -117,6 +117,7 @@ def test_ctrl_c_keeps_finished_rig_trials_and_resume_runs_only_the_rest(cli, tmp
     (["--set", "pole1=-1", "--set", "q_pos=1"], "belong to different controllers"),
     (["--set", "pole1=-1", "--controller", "lqr"], "a parameter of the place controller, but --controller is lqr"),
     (["--set", "pole1=-4"], "the place controller cannot be made"),
+    (["--set", "rate_hz=300"], "a whole number of 1 ms physics steps"),
     (["--set", "pole1=-1", "--scenario", "warp"], "--scenario 'warp': expected one or more of"),
     (["--set", "pole1=-1", "--scenario", "push", "--starts", "10,0"], "--starts sets release points"),
     (["--set", "pole1=-1", "--starts", "300,0"], "is off the touch panel"),

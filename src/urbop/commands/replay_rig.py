@@ -77,6 +77,8 @@ def run_rig_replay(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
     rows = replay_rig(rec, ctl, max_frames=args.max_frames)
     wall = time.perf_counter() - wall0
+    if not rows:
+        raise RecordError(f"{rec.path}: nothing to replay (--max-frames {args.max_frames}: expected at least 1)")
     cmp_summary, cmp_rows = compare_rig(rec, rows) if args.compare else (None, None)
     media = rows[-1]["t_s"] - rows[0]["t_s"] + 1.0 / spec.control_rate_hz
     summary: dict[str, Any] = {

@@ -47,8 +47,11 @@ RIG_PARAMS: dict[str, tuple[str, int | None, str | None, str, Callable[[float], 
     "kp": ("pid", 0, "pid", "control.pid[0]", lambda v: v >= 0, "a gain >= 0, rad/m"),
     "ki": ("pid", 1, "pid", "control.pid[1]", lambda v: v >= 0, "a gain >= 0, rad/(m s)"),
     "kd": ("pid", 2, "pid", "control.pid[2]", lambda v: v >= 0, "a gain >= 0, rad s/m"),
-    "rate_hz": ("control_rate_hz", None, None, "control.rate_hz", lambda v: 1.0 <= v <= 1000.0,
-                "a control rate of 1 to 1000 Hz"),
+    # The loop steps the physics at 1 ms: a control period must be a whole number of steps.
+    "rate_hz": ("control_rate_hz", None, None, "control.rate_hz",
+                lambda v: 1.0 <= v <= 1000.0 and abs(1000.0 / v - round(1000.0 / v)) < 1e-9,
+                "a control rate whose period is a whole number of 1 ms physics steps (1000, 500, 250, 200, "
+                "125, 100, 50, ... Hz)"),
     "bias_sigma": ("bias_sigma_mps2", None, None, "control.bias_sigma_mps2", lambda v: v >= 0,
                    "a random-walk rate >= 0, m/s^2 per sqrt(s)"),
     "lost_after": ("lost_after_s", None, None, "control.lost_after_s", lambda v: v > 0, "a time > 0, s"),
