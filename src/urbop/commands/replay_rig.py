@@ -18,7 +18,8 @@ from urbop.errors import RecordError
 
 OUTPUTS = ("commands.csv", "compare.csv", "replay.png", "compare.png", "summary.json")
 REPLAY_COLUMNS = ("frame", "t_s", "found", "panel_x_m", "panel_y_m", "est_x_m", "est_y_m", "est_vx_mps",
-                  "est_vy_mps", "est_bias_x_mps2", "est_bias_y_mps2", "bridging", "cmd_tilt_x_rad", "cmd_tilt_y_rad")
+                  "est_vy_mps", "est_bias_x_mps2", "est_bias_y_mps2", "bridging", "cmd_tilt_x_rad", "cmd_tilt_y_rad",
+                  "goal_x_count", "goal_y_count")
 
 # Flags of the UR3e replay that mean nothing for a rig record: refused, never silently ignored.
 _NOT_FOR_RIG = (("calibration", "--calibration (the rig has no camera)"), ("hsv", "--hsv (the rig has no camera)"),
@@ -179,8 +180,8 @@ def _print(rec, summary: dict[str, Any], out: Path) -> None:
     c = summary.get("compare")
     if c is not None:
         if c["identical"]:
-            print(f"  compare: identical: all {c['frames']} control periods (estimates, transfer flag and commands, "
-                  f"bit for bit)")
+            print(f"  compare: identical: all {c['frames']} control periods (estimates, transfer flag, commands and "
+                  f"servo goals, bit for bit)")
         else:
             m = c["max_abs_difference"]
             print(f"  compare: {c['differing_frames']} of {c['frames']} control periods differ, first at frame "
@@ -189,5 +190,6 @@ def _print(rec, summary: dict[str, Any], out: Path) -> None:
             print(f"    max |d tilt| {math.degrees(max(m['cmd_tilt_x_rad'], m['cmd_tilt_y_rad'])):.3g} deg, "
                   f"|d est| {1e3 * max(m['est_x_m'], m['est_y_m']):.3g} mm; transfer flag differs in "
                   f"{c['transfer_flag_mismatches']} periods; "
-                  + ("within" if c["within_tolerance"] else "BEYOND") + " the cross-host tolerance (1e-9 SI)")
+                  + f"servo goals differ in {c['goal_count_mismatches']}; "
+                  + ("within" if c["within_tolerance"] else "BEYOND") + " the cross-host tolerance (1e-9 SI, same counts)")
     print(f"  wrote {out}/: {', '.join(summary['files'])}")

@@ -46,8 +46,9 @@ RIG_RECORD_VERSION = 1
 FILES = {"rig": "rig.json", "steps": "steps.csv", "events": "events.jsonl", "summary": "summary.json"}
 
 # The controller's outputs the replay recomputes and --compare sets against the record.
+# The servo goals (whole counts, through the inverse linkage) follow from the command.
 COMPARED = ("est_x_m", "est_y_m", "est_vx_mps", "est_vy_mps", "est_bias_x_mps2", "est_bias_y_mps2",
-            "bridging", "cmd_tilt_x_rad", "cmd_tilt_y_rad")
+            "bridging", "cmd_tilt_x_rad", "cmd_tilt_y_rad", "goal_x_count", "goal_y_count")
 DISCRETE = ("bridging",)
 # What another machine may differ by. The inputs are recorded exactly, so only the arithmetic
 # differs: the gains (scipy's expm / DARE / place through LAPACK) and the filter's 3x3 matrix
@@ -59,8 +60,11 @@ DISCRETE = ("bridging",)
 # for -2,-4 moves the command by up to 0.029 rad in the sample record). The transfer flag is
 # discrete: no tolerance excuses a frame where it differs. NOT measured on a second host (none
 # was available): the emulation stands in for it.
+# The servo goals must be the same count (a 1e-9 rad change crosses a count boundary, 1.5e-3
+# rad wide, in about one period in a million).
 CROSS_HOST_TOL = {"est_x_m": 1e-9, "est_y_m": 1e-9, "est_vx_mps": 1e-9, "est_vy_mps": 1e-9,
-                  "est_bias_x_mps2": 1e-9, "est_bias_y_mps2": 1e-9, "cmd_tilt_x_rad": 1e-9, "cmd_tilt_y_rad": 1e-9}
+                  "est_bias_x_mps2": 1e-9, "est_bias_y_mps2": 1e-9, "cmd_tilt_x_rad": 1e-9, "cmd_tilt_y_rad": 1e-9,
+                  "goal_x_count": 0, "goal_y_count": 0}
 
 _INT_COLUMNS = ("frame", "found", "bridging", "goal_x_count", "goal_y_count", "servo_x_count", "servo_y_count")
 _STR_COLUMNS = ("no_contact",)
@@ -271,6 +275,9 @@ def make_controller(rec: RigRecord, *, controller: str | None = None, poles: Seq
 
 def replay_rig(rec: RigRecord, ctl, *, max_frames: int | None = None) -> list[dict[str, Any]]:
     """Feed ``ctl`` the recorded readings and encoder tilts, period by period; one row each."""
+    from urbop.sim.servo_rig.plant import ServoAxis
+
+    servo = ServoAxis(ctl.spec)          # only its inverse linkage and count limits are used
     rows = []
     for st in rec.steps[:max_frames]:
         reading = (st["panel_x_m"], st["panel_y_m"]) if st["found"] else None
@@ -280,7 +287,8 @@ def replay_rig(rec: RigRecord, ctl, *, max_frames: int | None = None) -> list[di
                      "panel_x_m": st["panel_x_m"], "panel_y_m": st["panel_y_m"],
                      "est_x_m": sx[0], "est_y_m": sy[0], "est_vx_mps": sx[1], "est_vy_mps": sy[1],
                      "est_bias_x_mps2": sx[2], "est_bias_y_mps2": sy[2], "bridging": int(ctl.bridging),
-                     "cmd_tilt_x_rad": cmd[0], "cmd_tilt_y_rad": cmd[1]})
+                     "cmd_tilt_x_rad": cmd[0], "cmd_tilt_y_rad": cmd[1],
+                     "goal_x_count": servo.counts_for_tilt(cmd[0]), "goal_y_count": servo.counts_for_tilt(cmd[1])})
     return rows
 
 
@@ -304,7 +312,7 @@ def compare_rig(rec: RigRecord, rows: Sequence[dict[str, Any]], tol: Mapping[str
     against ``tol`` (the cross-host tolerance; any frame whose transfer flag differs fails it)."""
     worst = dict.fromkeys(tol, 0.0)
     cmp_rows = []
-    identical = discrete = 0
+    identical = discrete = goals = 0
     first = None
     for old, new in zip(rec.steps, rows):
         diff = [k for k in COMPARED if not _same(old[k], new[k])]
@@ -313,6 +321,7 @@ def compare_rig(rec: RigRecord, rows: Sequence[dict[str, Any]], tol: Mapping[str
             out[f"rec_{k}"], out[f"new_{k}"] = old[k], new[k]
         cmp_rows.append(out)
         discrete += any(k in diff for k in DISCRETE)
+        goals += any(k in diff for k in ("goal_x_count", "goal_y_count"))
         for k in worst:
             worst[k] = max(worst[k], _diff(old[k], new[k]))
         if not diff:
@@ -323,6 +332,7 @@ def compare_rig(rec: RigRecord, rows: Sequence[dict[str, Any]], tol: Mapping[str
     over = {k: d for k, d in worst.items() if not d <= tol[k]}
     return {"frames": n, "identical_frames": identical, "differing_frames": n - identical,
             "identical": n > 0 and identical == n, "transfer_flag_mismatches": discrete,
+            "goal_count_mismatches": goals,
             "first_difference": first, "max_abs_difference": worst,
             "cross_host_tolerance": dict(tol), "within_tolerance": n > 0 and not over and discrete == 0,
             "beyond_tolerance": over,
