@@ -168,6 +168,7 @@ def _meta(d, **kw):
     (lambda d: (d / "steps.csv").write_text((d / "steps.csv").read_text().replace("\n1,0.01,1,", "\n1,0.01,x,", 1)),
      "line 3: column 'found' holds 'x'"),
     (lambda d: _meta(d, version=99), "rig record version 99"),
+    (lambda d: _meta(d, format="someone-elses-log"), "not a servo-4bar rig record (meta.json format 'someone-elses-log'"),
     (lambda d: _meta(d, closed=False), "closed = false"),
     (lambda d: _meta(d, run={}), "lacks the run's controller settings"),
 ])

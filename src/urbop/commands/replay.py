@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "out exactly the same (--compare shows it). A plain video or image folder "
                                    "needs --hsv, and --calibration (plate metres) or --pixel-scale (pixel-derived "
                                    "positions) for the controller. Writes DIR/track.csv, commands.csv, "
-                                   "summary.json, replay.png (+ compare.csv, compare.png).")
+                                   "summary.json, replay.png (+ compare.csv, compare.png). A record of the "
+                                   "two-servo rig (urbop sim --rig servo-4bar --record) replays its touch-panel "
+                                   "readings through the rig's controller (docs/servo-rig.md).")
     p.add_argument("source", metavar="RECORD_OR_VIDEO", help="a record folder, a video file, or an image folder")
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/replay-<time>)")
     p.add_argument("--compare", action="store_true",
