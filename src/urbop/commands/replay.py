@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "out exactly the same (--compare shows it). A plain video or image folder "
                                    "needs --hsv, and --calibration (plate metres) or --pixel-scale (pixel-derived "
                                    "positions) for the controller. Writes DIR/track.csv, commands.csv, "
-                                   "summary.json, replay.png (+ compare.csv, compare.png).")
+                                   "summary.json, replay.png (+ compare.csv, compare.png). A record of the "
+                                   "two-servo rig (urbop sim --rig servo-4bar --record) replays its touch-panel "
+                                   "readings through the rig's controller (docs/servo-rig.md).")
     p.add_argument("source", metavar="RECORD_OR_VIDEO", help="a record folder, a video file, or an image folder")
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/replay-<time>)")
     p.add_argument("--compare", action="store_true",
@@ -68,7 +70,11 @@ def _check_out(args: argparse.Namespace) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from urbop.record.reader import is_record
+    from urbop.record.rig import is_rig_record
 
+    if is_rig_record(args.source):      # the two-servo rig's records: commands/replay_rig.py
+        from urbop.commands.replay_rig import run_rig_replay
+        return run_rig_replay(args)
     if is_record(args.source):
         return _run_record(args)
     return _run_plain(args)
