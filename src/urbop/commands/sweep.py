@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local worker processes (default: cores)")
     p.add_argument("--resume", action="store_true", help="continue the stopped sweep in --out")
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/sweep-<time>)")
+    from urbop.commands.sweep_live import add_live_flags
+    add_live_flags(p)
     p.set_defaults(func=run)
 
 
@@ -64,8 +66,16 @@ def _check_out(out: Path, resume: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from urbop.commands import sweep_live
     from urbop.experiments.sweep import PID_KEYS, make_plan, parse_set, parse_starts
 
+    live = sweep_live.is_live(args)
+    if live:
+        sweep_live.check_flags(args)
+    elif any(getattr(args, k, None) for k in ("sim_host", "camera", "calibration", "hsv", "place_timeout",
+                                               "yes", "quiet")):
+        raise ConfigError("--sim-host, --camera, --calibration, --hsv, --place-timeout, --yes and --quiet are for "
+                          "a sweep on the arm: add --robot-ip IP or --sim, or drop them")
     if args.seeds is not None and args.seeds < 1:
         raise ConfigError("--seeds must be at least 1")
     if args.jobs is not None and args.jobs < 1:
@@ -93,12 +103,20 @@ def run(args: argparse.Namespace) -> int:
     if any(p.key in PID_KEYS for p in params) and cfg.control.controller != "pid":
         raise ConfigError(f"--set {params[0].name}: PID gains need --controller pid, not {cfg.control.controller!r}")
     starts = parse_starts(args.starts) if args.starts else ((cfg.sim.start_mm[0], cfg.sim.start_mm[1]),)
-    plan = make_plan(cfg, params, starts, 1 if args.seeds is None else args.seeds, phase_s=args.phase)
+    if live:
+        sweep_live.check_config(cfg, args)
+    plan = make_plan(cfg, params, starts, 1 if args.seeds is None else args.seeds,
+                     phase_s=math.nan if live else args.phase,
+                     run_on=("virtual arm" if args.sim else "arm") if live else "twin")
     out = args.out or default_out("sweep")
     from urbop.outdir import check_out_dir
     check_out_dir(out)       # a file or an unwritable place
     _check_out(out, args.resume)
     out.mkdir(parents=True, exist_ok=True)
+    if live:
+        status = sweep_live.run_live_sweep(plan, out, args)
+        _report(plan, out, status, f"{plan.cfg.control.controller} sweep on the {plan.run_on}")
+        return sweep_live.exit_code(status)
     status = _execute(plan, out, args, f"urbop sweep ({len(plan.trials)} trials)")
     _report(plan, out, status)
     return 130 if status["interrupted"] else 0
@@ -154,6 +172,7 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
     write_json_atomic(out / "summary.json", {
         "trials": status["total"], "finished": status["done"], "interrupted": status["interrupted"],
         "complete": status["done"] == status["total"], "wall_s_this_run": status.get("wall_s"),
+        "run_on": plan.run_on, "stopped": status.get("stopped") or None,
         "controller": c.control.controller, "duration_s": c.sim.duration_s, "render": c.sim.render,
         "actuator": {"mode": c.actuator.mode, "rate_hz": c.actuator.rate_hz}, "outcomes": counts,
         "params": [{"name": p.name, "key": p.key, "values_si": list(p.values_si), "paper_unit": p.paper}
@@ -161,7 +180,8 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
         "starts_mm": [list(s) for s in plan.starts_mm], "seeds": len(plan.seeds),
         "metrics": "settled: within 1 cm for the whole last steady_window_s and never off the plate "
                    "(urbop.experiments.metrics)", "summary": summary, "plots": plots})
-    state = "interrupted: --resume continues it" if status["interrupted"] else "complete"
+    state = ("interrupted: --resume continues it" if status["interrupted"] else "complete"
+             if status["done"] == status["total"] else "stopped: --resume continues it")
     print(f"urbop sweep: {status['done']}/{status['total']} trials ({status['ran']} run now in "
           f"{status.get('wall_s', math.nan):.1f} s, {state}); {c.control.controller}, {c.sim.duration_s:g} s each")
     names = [p.name for p in plan.params]

@@ -189,6 +189,9 @@ class SweepPlan:
     starts_mm: tuple[tuple[float, float], ...]
     seeds: tuple[int, ...]
     trials: tuple[Trial, ...]
+    # Where the trials run: "twin" (the batch twin or the per-trial simulator), "arm" (a UR3e,
+    # one after another through the live path) or "virtual arm" (that path on the simulated twin).
+    run_on: str = "twin"
 
     def spec(self, trial: Trial) -> TrialSpec:
         cfg = apply_params(self.cfg, {p.key: v for p, v in zip(self.params, trial.values)})
@@ -196,13 +199,16 @@ class SweepPlan:
 
     def fingerprint(self) -> str:
         """What must match for ``--resume`` to continue this sweep."""
-        blob = json.dumps({"config": self.cfg.to_dict(), "params": [(p.key, p.values_si) for p in self.params],
-                           "starts": self.starts_mm, "seeds": self.seeds}, sort_keys=True, default=str)
+        what = {"config": self.cfg.to_dict(), "params": [(p.key, p.values_si) for p in self.params],
+                "starts": self.starts_mm, "seeds": self.seeds}
+        if self.run_on != "twin":      # (twin sweeps keep the fingerprint they always had)
+            what["run_on"] = self.run_on
+        blob = json.dumps(what, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def make_plan(cfg: Config, params: Sequence[Param], starts_mm: Sequence[tuple[float, float]],
-              n_seeds: int, *, phase_s: float | None = None) -> SweepPlan:
+              n_seeds: int, *, phase_s: float | None = None, run_on: str = "twin") -> SweepPlan:
     if n_seeds < 1:
         raise ConfigError("--seeds must be at least 1")
     keys = [p.key for p in params]
@@ -227,7 +233,7 @@ def make_plan(cfg: Config, params: Sequence[Param], starts_mm: Sequence[tuple[fl
                 ph = phase_for_seed(seed, period) if phase_s is None else phase_s
                 trials.append(Trial(len(trials), tuple(float(v) for v in combo), (float(s[0]), float(s[1])), seed, ph))
     return SweepPlan(cfg, tuple(params), tuple((float(a), float(b)) for a, b in starts_mm),
-                     tuple(range(n_seeds)), tuple(trials))
+                     tuple(range(n_seeds)), tuple(trials), run_on)
 
 
 # -- running -----------------------------------------------------------------------------------
@@ -285,7 +291,7 @@ def columns(plan: SweepPlan) -> list[str]:
         cols.append(p.key)
         if p.paper:
             cols.append(p.name + "_paper")
-    return cols + ["start_x_mm", "start_y_mm", "seed", "phase_s", "controller", *METRIC_COLUMNS, "version"]
+    return cols + ["start_x_mm", "start_y_mm", "seed", "phase_s", "controller", *METRIC_COLUMNS, "version", "run_on"]
 
 
 def result_row(plan: SweepPlan, trial: Trial, metrics: dict) -> dict:
@@ -295,7 +301,8 @@ def result_row(plan: SweepPlan, trial: Trial, metrics: dict) -> dict:
         if p.paper:
             row[p.name + "_paper"] = round(p.shown(v), 12)
     row.update(start_x_mm=trial.start_mm[0], start_y_mm=trial.start_mm[1], seed=trial.seed,
-               phase_s=round(trial.phase_s, 6), controller=plan.cfg.control.controller, version=urbop.__version__)
+               phase_s=round(trial.phase_s, 6), controller=plan.cfg.control.controller, version=urbop.__version__,
+               run_on=plan.run_on)
     row.update({k: metrics[k] for k in METRIC_COLUMNS})
     return row
 
@@ -315,7 +322,7 @@ def read_results(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def _prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
+def prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
     """Start ``out`` (plan.json, results.csv header) or check it for ``--resume``; returns the
     trials already done."""
     results_path = out / "results.csv"
@@ -342,6 +349,24 @@ def _prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
     return set()
 
 
+def append_trials(plan: SweepPlan, out: Path, results_file, done: Sequence[tuple[Trial, dict, np.ndarray]],
+                  cols: Sequence[str] | None = None) -> None:
+    """Finished trials (trial, metrics, trace (n, 3) of t, x, y) onto disk: traces first, to
+    ``traces/``, then their rows appended to ``results.csv`` (open in ``results_file``) in one
+    write, so that a row on disk is a finished trial and an interrupt leaves no partial row."""
+    if not done:
+        return
+    cols = cols or columns(plan)
+    first = min(t.index for t, _, _ in done)
+    np.savez_compressed(out / "traces" / f"trials-{first:06d}.npz", index=np.array([t.index for t, _, _ in done]),
+                        **{f"t{t.index}": np.asarray(tr, dtype=np.float32) for t, _, tr in done})
+    buf = io.StringIO()
+    csv.writer(buf).writerows([[_cell(result_row(plan, t, m).get(c)) for c in cols] for t, m, _ in done])
+    results_file.write(buf.getvalue())   # one write: an interrupt lands before or after it
+    results_file.flush()
+    os.fsync(results_file.fileno())
+
+
 def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local", address: str | None = None,
                jobs: int | None = None, resume: Sequence[bool] | bool = False,
                progress: Callable[[int, int], None] | None = None) -> list[dict]:
@@ -353,7 +378,7 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
     from urbop.experiments.engines import make_engine
 
     resumes = [resume] * len(sweeps) if isinstance(resume, bool) else list(resume)
-    done_sets = [_prepare(plan, out, r) for (plan, out), r in zip(sweeps, resumes)]
+    done_sets = [prepare(plan, out, r) for (plan, out), r in zip(sweeps, resumes)]
     items = [((k, t.index), plan.spec(t)) for k, ((plan, _), done) in enumerate(zip(sweeps, done_sets))
              for t in plan.trials if t.index not in done]
     total = sum(len(plan.trials) for plan, _ in sweeps)
@@ -371,16 +396,7 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
                 mine = [(i, m, tr) for (kk, i), m, tr in results if kk == k]
                 if not mine:
                     continue
-                # Traces first, then the rows: a row in results.csv means the trial is done.
-                first = min(i for i, _, _ in mine)
-                np.savez_compressed(out / "traces" / f"trials-{first:06d}.npz", index=np.array([i for i, _, _ in mine]),
-                                    **{f"t{i}": tr for i, _, tr in mine})
-                buf = io.StringIO()
-                csv.writer(buf).writerows([[_cell(result_row(plan, by_index[k][i], m).get(c)) for c in cols[k]]
-                                           for i, m, _ in mine])
-                files[k].write(buf.getvalue())   # one write: an interrupt lands before or after it
-                files[k].flush()
-                os.fsync(files[k].fileno())
+                append_trials(plan, out, files[k], [(by_index[k][i], m, tr) for i, m, tr in mine], cols[k])
                 n_done += len(mine)
             if progress:
                 progress(n_done, total)
