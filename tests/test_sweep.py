@@ -175,3 +175,18 @@ def test_cli_sweep_render_runs_the_per_trial_simulator_and_agrees_with_the_batch
     # Rendered detections differ from the measurement model by their pixel error only.
     assert np.abs(r[:, 1:] - b[:, 1:]).max() < 0.003
     assert b[-1, 1] < 0.07        # the ball did move towards the centre
+
+
+def test_cli_sweep_applies_the_config_mismatch_on_the_batch_twin(cli, tmp_path):
+    base = ["sweep", "--set", "kp=1.4", "--set", "kd=3.7", "--set", "ki=0.13", "--units", "paper",
+            "--starts", "80,45", "--duration", "4", "--jobs", "1"]
+    m = tmp_path / "m.toml"
+    m.write_text("[mismatch]\nball_inertia = 'solid'\nplate_level_error_deg = [0.5, 0.0]\ncamera_latency_s = 0.09\n")
+    p0 = cli(*base, "--out", str(tmp_path / "nominal"))
+    p1 = cli(*base, "--config", str(m), "--out", str(tmp_path / "mismatch"))
+    assert p0.returncode == 0 and p1.returncode == 0, p1.stderr
+    s = json.loads((tmp_path / "mismatch" / "summary.json").read_text())
+    assert s["mismatch"] == {"ball_inertia": "solid", "plate_level_error_deg": [0.5, 0.0], "camera_latency_s": 0.09}
+    assert json.loads((tmp_path / "nominal" / "summary.json").read_text())["mismatch"] == {}
+    r0, r1 = _rows(tmp_path / "nominal" / "results.csv")[0], _rows(tmp_path / "mismatch" / "results.csv")[0]
+    assert abs(float(r0["iae_m_s"]) - float(r1["iae_m_s"])) > 1e-3

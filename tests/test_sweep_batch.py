@@ -89,3 +89,44 @@ def test_batch_per_trial_world_parameters_match_a_simulator_configured_with_them
     assert len(x) == len(got[1].x_m)
     assert np.abs(x - got[1].x_m).max() < TOL_M and np.abs(y - got[1].y_m).max() < TOL_M
     assert np.abs(got[0].x_m[-20:] - got[1].x_m[-20:]).max() > 1e-3    # and the world did change the run
+
+
+MISMATCH = {"mismatch.camera_latency_s": 0.08, "mismatch.arm_latency_s": 0.05, "mismatch.rolling_resistance": 0.004,
+            "mismatch.ball_inertia": "solid", "mismatch.plate_level_error_deg": [0.3, -0.2],
+            "mismatch.calibration_scale_error": 0.03, "mismatch.calibration_rotation_deg": 2.0,
+            "mismatch.detector_noise_px": 1.5}
+
+
+@pytest.mark.parametrize("controller", ["pid", pytest.param("lqr", marks=pytest.mark.slow)])
+def test_batch_twin_under_every_mismatch_key_matches_the_per_trial_simulator(controller):
+    """[mismatch] reaches the batch twin through TrialSpec.from_config (as the sweep builds its
+    trials) and gives the per-trial simulator's trajectories, to TOL_M over the whole run: the
+    controller keeps the nominal model (for the LQR the believed latency, hence the stamp error)."""
+    over = {"sim.render": False, "sim.duration_s": 4.0, "control.controller": controller,
+            "sim.measurement_noise_m": 0.0002}
+    if controller == "pid":
+        over["control.pid_preset"] = "paper"
+    cfg = load_config(None, {**over, **MISMATCH})
+    specs = [TrialSpec.from_config(cfg, (0.07, -0.03), 3, 0.1), TrialSpec.from_config(cfg, (-0.08, 0.045), 4, 0.2)]
+    got = _compare(cfg, specs)
+    nominal = run_batch([TrialSpec.from_config(load_config(None, over), (0.07, -0.03), 3, 0.1)])[0]
+    assert np.abs(nominal.x_m[-20:] - got[0].x_m[-20:]).max() > 1e-3      # and the mismatch did change the run
+
+
+def test_a_mismatch_key_the_batch_twin_does_not_model_is_refused_in_one_line(monkeypatch):
+    from urbop.errors import ConfigError
+    from urbop.experiments import batch
+
+    monkeypatch.setattr(batch, "BATCH_MISMATCH", tuple(k for k in batch.BATCH_MISMATCH if k != "detector_noise_px"))
+    cfg = load_config(None, {"sim.render": False, "mismatch.detector_noise_px": 1.0})
+    with pytest.raises(ConfigError, match=r"^\[mismatch\] detector_noise_px: the batch twin does not model it"):
+        TrialSpec.from_config(cfg, (0.0, 0.0), 0)
+    TrialSpec.from_config(load_config(None, {"sim.render": False}), (0.0, 0.0), 0)   # no mismatch: fine
+
+
+def test_an_arm_latency_of_a_pick_up_period_runs_on_the_per_trial_simulator():
+    from urbop.experiments.batch import supported
+
+    assert supported(load_config(None, {"sim.render": False})) is None
+    why = supported(load_config(None, {"sim.render": False, "mismatch.arm_latency_s": 0.4}))
+    assert why and "per-trial simulator" in why

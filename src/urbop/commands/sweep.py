@@ -172,7 +172,7 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
     write_json_atomic(out / "summary.json", {
         "trials": status["total"], "finished": status["done"], "interrupted": status["interrupted"],
         "complete": status["done"] == status["total"], "wall_s_this_run": status.get("wall_s"),
-        "run_on": plan.run_on, "stopped": status.get("stopped") or None,
+        "run_on": plan.run_on, "stopped": status.get("stopped") or None, "mismatch": _mismatch(c),
         "controller": c.control.controller, "duration_s": c.sim.duration_s, "render": c.sim.render,
         "actuator": {"mode": c.actuator.mode, "rate_hz": c.actuator.rate_hz}, "outcomes": counts,
         "params": [{"name": p.name, "key": p.key, "values_si": list(p.values_si), "paper_unit": p.paper}
@@ -195,6 +195,12 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
         print(f"  ... {len(summary) - 40} more grid points in summary.csv")
     print(f"  wrote {out}/: results.csv, summary.json, summary.csv" + "".join(", " + p for p in plots))
     return {"summary": summary, "plots": plots, "rows": rows}
+
+
+def _mismatch(cfg) -> dict:
+    """The [mismatch] keys set (the twin's truth where it differs from the nominal configuration)."""
+    from urbop.commands.sim import mismatch_changes
+    return mismatch_changes(cfg)
 
 
 PAPER_BASE = {"kp": 1.4, "kd": 3.7, "ki": 0.13}

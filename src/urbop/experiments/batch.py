@@ -41,6 +41,7 @@ from typing import Sequence
 import numpy as np
 
 from urbop.config import Config
+from urbop.errors import ConfigError
 from urbop.sim.plant import G
 
 _V_REST = 1e-6  # m/s, as urbop.sim.plant
@@ -65,6 +66,43 @@ class TrialSpec:
     camera_latency_s: float | None = None
     arm_latency_s: float | None = None
     noise_px: float | None = None
+    calibration_scale_error: float = 0.0        # measured = (1 + s) R(theta) (the calibration's reading)
+    calibration_rotation_rad: float = 0.0
+    detector_noise_px: float = 0.0              # extra detector noise, 1 sigma per axis (px)
+
+    @classmethod
+    def from_config(cls, cfg: Config, start_m: tuple[float, float], seed: int, phase_s: float = 0.0
+                    ) -> "TrialSpec":
+        """The trial of ``cfg`` with its ``[mismatch]`` section as the twin's truth (resolved
+        by :func:`urbop.sim.truth.twin_truth`, as the per-trial simulator and ``run --sim``
+        resolve it). Refuses, in one line, a ``[mismatch]`` key this twin does not model."""
+        from urbop.sim.truth import twin_truth
+
+        unknown = unsupported_mismatch(cfg)
+        if unknown:
+            raise ConfigError(f"[mismatch] {', '.join(unknown)}: the batch twin does not model "
+                              f"{'it' if len(unknown) == 1 else 'them'} (it honours {', '.join(BATCH_MISMATCH)}); "
+                              "remove it, or add --render to run the per-trial simulator")
+        t = twin_truth(cfg)
+        return cls(cfg, start_m, seed, phase_s, k=t.k, rolling_resistance=t.rolling_resistance,
+                   level_error_rad=t.level_error_rad, camera_latency_s=t.camera_latency_s,
+                   arm_latency_s=t.arm_latency_s, calibration_scale_error=t.calibration_scale_error,
+                   calibration_rotation_rad=t.calibration_rotation_rad, detector_noise_px=t.detector_noise_px)
+
+
+# The [mismatch] keys the batch twin honours: all of urbop.config.MismatchConfig's today. A key
+# added there later is refused (TrialSpec.from_config) until the batch twin models it.
+BATCH_MISMATCH = ("camera_latency_s", "arm_latency_s", "rolling_resistance", "ball_inertia", "plate_level_error_deg",
+                  "calibration_scale_error", "calibration_rotation_deg", "detector_noise_px")
+
+
+def unsupported_mismatch(cfg: Config) -> list[str]:
+    """The [mismatch] keys set away from "no mismatch" that the batch twin does not model."""
+    from urbop.config import MismatchConfig
+
+    none = MismatchConfig()
+    return [f.name for f in dataclasses.fields(MismatchConfig)
+            if f.name not in BATCH_MISMATCH and getattr(cfg.mismatch, f.name) != getattr(none, f.name)]
 
 
 @dataclass
@@ -96,6 +134,12 @@ def supported(cfg: Config) -> str | None:
         return "rendering (sim.render = true) needs the per-trial simulator"
     if cfg.control.setpoint != "point":
         return f"set-point {cfg.control.setpoint!r}: the batch twin holds a fixed point"
+    from urbop.sim.truth import twin_truth
+
+    a, dt = cfg.actuator, cfg.sim.physics_dt_s
+    period = max(1, round(1.0 / ((a.rate_hz if a.mode == "move" else a.servo_rate_hz) * dt)))
+    if int(round(twin_truth(cfg).arm_latency_s / dt)) >= period:
+        return "an arm latency of a pick-up period or more needs the per-trial simulator"
     return None
 
 
@@ -267,6 +311,15 @@ def run_batch(trials: Sequence[TrialSpec], *, table: MeasurementTable | None = N
                                    else t.arm_latency_s) / dt)) for t in trials])
     noise_px = arr(lambda t: t.noise_px, lambda t: t.cfg.sim.measurement_noise_px)
     noise_m = sim.measurement_noise_m
+    # The controller stamps a detection with its arrival less the latency it believes: off by
+    # the true latency less the believed one (as the per-trial simulator's stamp error).
+    stamp_err = np.array([(t.cfg.camera.latency_s if t.camera_latency_s is None else t.camera_latency_s)
+                          - t.cfg.camera.latency_s for t in trials])
+    det_noise = np.array([t.detector_noise_px for t in trials], dtype=float)
+    cal_s = 1.0 + np.array([t.calibration_scale_error for t in trials], dtype=float)
+    cal_c = np.cos([t.calibration_rotation_rad for t in trials])
+    cal_n = np.sin([t.calibration_rotation_rad for t in trials])
+    cal_off = bool(np.any(cal_s != 1.0) or np.any(cal_n != 0.0))
     hz = act.rate_hz if act.mode == "move" else act.servo_rate_hz
     period = max(1, round(1.0 / (hz * dt)))
     if np.any(arm_lat >= period):
@@ -280,9 +333,12 @@ def run_batch(trials: Sequence[TrialSpec], *, table: MeasurementTable | None = N
     alpha_servo = 1.0 if act.servo_lookahead_s <= 0 else 1.0 - math.exp(-dt / act.servo_lookahead_s)
     sp = np.array([cfg0.control.setpoint_mm[0] / 1000.0, cfg0.control.setpoint_mm[1] / 1000.0])
 
-    # Noise: the per-trial simulator's draws, in its order (u, v[, plate x, plate y] per frame).
-    width = 4 if noise_m > 0 else 2
-    noise = np.stack([np.random.default_rng(t.seed).standard_normal((n_frames, width)) for t in trials], axis=1)
+    # Noise: the per-trial simulator's draws, in its order per frame: u, v, [the extra detector
+    # noise's u, v,] [plate x, plate y]; here as columns u, v, extra u, extra v, x, y (0: not drawn).
+    noise = np.zeros((n_frames, n, 6))
+    for j, t in enumerate(trials):
+        cols_j = [0, 1] + ([2, 3] if det_noise[j] > 0 else []) + ([4, 5] if noise_m > 0 else [])
+        noise[:, j, cols_j] = np.random.default_rng(t.seed).standard_normal((n_frames, len(cols_j)))
 
     # Controllers.
     pid_mask = np.array([vectorise_pid and t.cfg.control.controller == "pid" for t in trials])
@@ -336,9 +392,13 @@ def run_batch(trials: Sequence[TrialSpec], *, table: MeasurementTable | None = N
             fi = next_frame
             cap[fi] = pos
             nz = noise[fi]
-            mx, my = table.measure(pos[:, 0], pos[:, 1], noise_px * nz[:, 0], noise_px * nz[:, 1])
+            mx, my = table.measure(pos[:, 0], pos[:, 1], noise_px * nz[:, 0] + det_noise * nz[:, 2],
+                                   noise_px * nz[:, 1] + det_noise * nz[:, 3])
+            if cal_off:
+                # A calibration a little off (scale, rotation about the centre) misplaces every detection.
+                mx, my = cal_s * (cal_c * mx - cal_n * my), cal_s * (cal_n * mx + cal_c * my)
             if noise_m > 0:
-                mx, my = mx + noise_m * nz[:, 2], my + noise_m * nz[:, 3]
+                mx, my = mx + noise_m * nz[:, 4], my + noise_m * nz[:, 5]
             meas[fi, :, 0], meas[fi, :, 1] = mx, my
             next_frame += 1
             due_step = np.where(next_proc < next_frame, frame_steps_pad[next_proc] + cam_lat, never)
@@ -359,7 +419,8 @@ def run_batch(trials: Sequence[TrialSpec], *, table: MeasurementTable | None = N
                     continue
                 fv = int(fidx[idx])
                 lt = None if not np.isfinite(last_taken[idx]) else (float(last_target[idx, 0]), float(last_target[idx, 1]))
-                m_ = Measurement(float(frame_steps_arr[fv] * dt), (float(meas[fv, idx, 0]), float(meas[fv, idx, 1])),
+                m_ = Measurement(float(frame_steps_arr[fv] * dt + stamp_err[idx]),
+                                 (float(meas[fv, idx, 0]), float(meas[fv, idx, 1])),
                                  (float(tilt[idx, 0]), float(tilt[idx, 1])), now_s=i * dt,
                                  next_pickup_s=float(next_pick[idx]) * dt, target_tilt_rad=lt,
                                  target_taken_s=None if lt is None else float(last_taken[idx]))

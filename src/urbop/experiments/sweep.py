@@ -195,7 +195,11 @@ class SweepPlan:
 
     def spec(self, trial: Trial) -> TrialSpec:
         cfg = apply_params(self.cfg, {p.key: v for p, v in zip(self.params, trial.values)})
-        return TrialSpec(cfg, (trial.start_mm[0] / 1000.0, trial.start_mm[1] / 1000.0), trial.seed, trial.phase_s)
+        start = (trial.start_mm[0] / 1000.0, trial.start_mm[1] / 1000.0)
+        if supported(cfg) is None:
+            # The batch twin: [mismatch] as the trial's truth (refused in one line if it cannot).
+            return TrialSpec.from_config(cfg, start, trial.seed, trial.phase_s)
+        return TrialSpec(cfg, start, trial.seed, trial.phase_s)   # the per-trial simulator applies it itself
 
     def fingerprint(self) -> str:
         """What must match for ``--resume`` to continue this sweep."""
@@ -223,6 +227,8 @@ def make_plan(cfg: Config, params: Sequence[Param], starts_mm: Sequence[tuple[fl
     for p in params:
         for v in p.values_si:
             apply_params(cfg, {p.key: v})
+    if supported(cfg) is None:
+        TrialSpec.from_config(cfg, (0.0, 0.0), 0)     # a [mismatch] the batch twin cannot model: refused now
     period = pickup_period_s(cfg)
     grids = np.meshgrid(*[np.array(p.values_si) for p in params], indexing="ij") if params else []
     combos = list(zip(*[g.ravel().tolist() for g in grids])) if params else [()]
