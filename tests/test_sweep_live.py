@@ -90,6 +90,26 @@ def test_sweep_sim_stops_at_a_lost_ball_without_a_terminal_and_resume_yes_runs_t
 
 
 @pytest.mark.realtime
+def test_sweep_sim_asks_on_the_terminal_after_a_lost_ball_and_enter_goes_on(tmp_path):
+    import pty
+
+    out = tmp_path / "sw"
+    master, slave = pty.openpty()
+    try:
+        os.write(master, b"\n")          # typed ahead: the answer waits in the terminal until asked
+        env = dict(os.environ, PYTHONPATH=str(SRC))
+        p = subprocess.run([sys.executable, "-m", "urbop", "sweep", "--config", str(_small(tmp_path)), "--sim",
+                            "--quiet", *GRID, "--duration", "3", "--out", str(out)],
+                           stdin=slave, capture_output=True, text=True, env=env, timeout=240)
+    finally:
+        os.close(slave)
+        os.close(master)
+    assert p.returncode == 0, (p.stdout, p.stderr)
+    assert "trial #0 lost the ball: put the ball back; Enter runs the next trial" in p.stdout
+    assert sorted(r["trial"] for r in _rows(out / "results.csv")) == ["0", "1"]
+
+
+@pytest.mark.realtime
 def test_sweep_sim_ctrl_c_mid_trial_levels_stops_and_counts_no_row(tmp_path):
     out = tmp_path / "sw"
     cfg = load_config(_small(tmp_path))
