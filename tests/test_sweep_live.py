@@ -214,8 +214,9 @@ def test_sweep_on_the_arm_refuses_preset_and_mismatch(tmp_path):
     cfg.write_text("[mismatch]\nball_inertia = 'solid'\n")
     p = run_cli("sweep", "--robot-ip", "127.0.0.9", "--config", str(cfg), "--set", "kp=1.4", "--units", "paper",
                 "--out", str(tmp_path / "o"))
-    assert p.returncode == 2 and "a run on a robot cannot apply it" in p.stderr, p.stderr
+    assert p.returncode == 2 and "a sweep on a robot cannot apply it" in p.stderr, p.stderr
     cfg.write_text("[mismatch]\ncamera_latency_s = 0.05\n")
     p = run_cli("sweep", "--sim", "--config", str(cfg), "--set", "kp=1.4", "--units", "paper",
                 "--out", str(tmp_path / "o"))
-    assert p.returncode == 2 and "run --sim applies [mismatch]" in p.stderr, p.stderr
+    assert p.returncode == 2 and "which applies [mismatch] rolling_resistance" in p.stderr, p.stderr
+    assert "not camera_latency_s" in p.stderr

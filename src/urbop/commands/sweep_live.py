@@ -95,9 +95,19 @@ def check_flags(args: argparse.Namespace) -> None:
 
 
 def check_config(cfg: Config, args: argparse.Namespace) -> None:
-    from urbop.commands.run import _check_mismatch
+    from urbop.commands.run import RUN_SIM_MISMATCH
+    from urbop.commands.sim import mismatch_changes
 
-    _check_mismatch(cfg, bool(args.sim))     # as urbop run: none on a robot, the twin's physics with --sim
+    # As urbop run: no [mismatch] on a robot; with --sim the real-time twin's physics keys only.
+    changed = mismatch_changes(cfg)
+    if changed and args.robot_ip:
+        raise ConfigError(f"[mismatch] describes the simulated twin; a sweep on a robot cannot apply it "
+                          f"(remove {', '.join(changed)})")
+    other = [k for k in changed if k not in RUN_SIM_MISMATCH]
+    if other:
+        raise ConfigError(f"sweep --sim runs the live path of run --sim, which applies [mismatch] "
+                          f"{', '.join(RUN_SIM_MISMATCH)} only, not {', '.join(other)} (the batch twin, "
+                          f"without --sim, applies every key)")
     if args.robot_ip and (args.calibration is None or args.hsv is None):
         raise ConfigError("a sweep on the arm needs --calibration FILE and --hsv FILE (see 'urbop calibrate')")
 
