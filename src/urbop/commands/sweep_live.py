@@ -68,7 +68,7 @@ def check_flags(args: argparse.Namespace) -> None:
                ("--address", args.address is not None, "trials run one after another on one arm"),
                ("--jobs", args.jobs is not None, "trials run one after another on one arm"),
                ("--render", args.render, "the camera is the real (or the twin's synthetic) one"),
-               ("--preset", args.preset is not None, "its 588 trials are a study for the twin; give its --set "
+               ("--preset", args.preset is not None, "its 560 trials are a study for the twin; give its --set "
                                                      "values to run some of them on the arm"),
                ("--seeds", args.seeds not in (None, 1), "a seed draws the twin's noise and the arm's phase, which "
                                                         "the arm has of its own; repeat a start in --starts to "
