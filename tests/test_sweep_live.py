@@ -197,6 +197,8 @@ def test_sweep_robot_ip_placement_timeout_uploads_nothing(rehearsal, tmp_path):
     (["--sim", "--camera", "0"], "--camera is for --robot-ip"),
     (["--robot-ip", "127.0.0.9", "--sim-host", "127.0.0.5"], "--sim-host is the virtual controller's"),
     (["--robot-ip", "127.0.0.9"], "needs --calibration FILE and --hsv FILE"),
+    (["--robot-ip", "robot 1"], "robot address 'robot 1' is not an IP address or host name"),
+    (["--robot-ip", "127.0.0.9", "--calibration", "/no/cal.toml", "--hsv", "/no/hsv.toml"], "/no/cal.toml"),
     (["--yes"], "are for a sweep on the arm"),
     (["--sim", "--sim-host", "10.0.0.1"], "--sim-host must be a loopback IPv4 address"),
 ])

@@ -115,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if live:
         status = sweep_live.run_live_sweep(plan, out, args)
+        if status.get("not_started"):
+            return sweep_live.exit_code(status)
         _report(plan, out, status, f"{plan.cfg.control.controller} sweep on the {plan.run_on}")
         return sweep_live.exit_code(status)
     status = _execute(plan, out, args, f"urbop sweep ({len(plan.trials)} trials)")

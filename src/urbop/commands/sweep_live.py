@@ -108,8 +108,16 @@ def check_config(cfg: Config, args: argparse.Namespace) -> None:
         raise ConfigError(f"sweep --sim runs the live path of run --sim, which applies [mismatch] "
                           f"{', '.join(RUN_SIM_MISMATCH)} only, not {', '.join(other)} (the batch twin, "
                           f"without --sim, applies every key)")
-    if args.robot_ip and (args.calibration is None or args.hsv is None):
-        raise ConfigError("a sweep on the arm needs --calibration FILE and --hsv FILE (see 'urbop calibrate')")
+    if args.robot_ip:
+        from urbop.robot.arm import check_robot_address
+        from urbop.vision.calibration import load_calibration, load_hsv
+
+        # Cheap checks before anything is written or opened: the address, then the files.
+        check_robot_address(args.robot_ip)
+        if args.calibration is None or args.hsv is None:
+            raise ConfigError("a sweep on the arm needs --calibration FILE and --hsv FILE (see 'urbop calibrate')")
+        load_calibration(args.calibration)
+        load_hsv(args.hsv)
 
 
 @dataclass
@@ -298,20 +306,43 @@ def run_live_sweep(plan, out: Path, args: argparse.Namespace) -> dict:
     """Every trial of ``plan`` not yet in ``out/results.csv``, one after another. Returns the
     status dict of :func:`urbop.experiments.sweep.run_sweeps` plus ``stopped`` (why the sweep
     ended early: ``""``, ``interrupted``, ``terminated``, ``ball lost``, ``error``) and ``error``."""
-    from urbop.experiments.sweep import append_trials, columns, prepare, read_results
+    from urbop.experiments.sweep import prepare, read_results
     from urbop.robot.run import Terminated, install_sigterm
 
-    done = prepare(plan, out, args.resume)
+    t0 = time.perf_counter()
+    restore = install_sigterm()
+    done: set[int] = set()
+    try:
+        # The camera (or the virtual controller) first: one that does not open leaves --out as it was.
+        with _Rig(plan.cfg, args) as rig:
+            done = prepare(plan, out, args.resume)
+            stopped, error = _run_trials(rig, plan, out, args, done)
+    except (KeyboardInterrupt, Terminated) as exc:
+        # Before the first trial started (the virtual controller starting, the camera opening).
+        stopped, error = ("interrupted" if isinstance(exc, KeyboardInterrupt) else "terminated"), ""
+    finally:
+        restore()
+    if not (out / "results.csv").exists():
+        return {"not_started": True, "stopped": stopped, "error": error}
+    on_disk = len({int(r["trial"]) for r in read_results(out / "results.csv")})
+    return {"done": on_disk, "total": len(plan.trials), "ran": on_disk - len(done),
+            "interrupted": stopped in ("interrupted", "terminated"), "stopped": stopped, "error": error,
+            "wall_s": time.perf_counter() - t0}
+
+
+def _run_trials(rig: _Rig, plan, out: Path, args: argparse.Namespace, done: set[int]) -> tuple[str, str]:
+    """The trials not in ``done``; returns (stopped, error) as :func:`run_live_sweep` reports them."""
+    from urbop.commands.run import arm_state_line
+    from urbop.experiments.sweep import append_trials, columns
+    from urbop.robot.run import Terminated
+
     todo = [t for t in plan.trials if t.index not in done]
     cols = columns(plan)
     place_timeout = args.place_timeout or (10.0 if args.sim else PLACE_TIMEOUT_S)
-    stopped, error = "", ""
-    t0 = time.perf_counter()
-    restore = install_sigterm()
     print(f"urbop sweep {live_flag(args)}: {len(todo)} trials to run ({len(done)} of {len(plan.trials)} already "
           f"in results.csv), {plan.cfg.sim.duration_s:g} s each, one after another")
     try:
-        with _Rig(plan.cfg, args) as rig, open(out / "results.csv", "a", newline="", encoding="utf-8") as f:
+        with open(out / "results.csv", "a", newline="", encoding="utf-8") as f:
             for n, trial in enumerate(todo, 1):
                 print(_trial_line(plan, trial, n, len(todo)))
                 cfg = plan.spec(trial).cfg
@@ -323,53 +354,42 @@ def run_live_sweep(plan, out: Path, args: argparse.Namespace) -> dict:
                 except UrbopError as exc:
                     o = TrialOutcome("error", str(exc))
                 if o.reason in ("interrupted", "terminated", "error"):
-                    stopped, error = o.reason, o.error
-                    arm = o.summary.get("streamer")
-                    if arm:
-                        from urbop.commands.run import arm_state_line
-                        print(f"  trial stopped ({o.reason}); {arm_state_line(arm)}; not counted")
-                    break
+                    if o.summary.get("streamer"):
+                        print(f"  trial stopped ({o.reason}); {arm_state_line(o.summary['streamer'])}; not counted")
+                    return o.reason, o.error
                 append_trials(plan, out, f, [(trial, o.metrics, o.trace)], cols)
                 m = o.metrics
                 ts = m["settling_time_1cm_s"]
                 print(f"  {m['outcome']}" + (f", settled to 1 cm at {ts:.2f} s" if ts is not None else "")
                       + (f", lost the ball at {m['fell_off_at_s']:.2f} s" if m["fell_off"] else "")
-                      + f"; steady-state error {1000 * m['steady_state_error_m']:.1f} mm; the plate was "
-                      + ("levelled" if o.summary.get("streamer", {}).get("levelled") else "NOT levelled")
-                      + " and the arm stopped")
+                      + f"; steady-state error {1000 * m['steady_state_error_m']:.1f} mm; "
+                      + arm_state_line(o.summary.get("streamer", {})))
                 if o.lost_ball and n < len(todo):
                     what = f"trial #{trial.index} lost the ball"
                     if args.yes:
                         print(f"  {what}; --yes: going on")
                     elif sys.stdin is not None and sys.stdin.isatty():
                         if not _ask_to_go_on(what):
-                            stopped = "ball lost"
-                            error = f"{what}; stopped on the terminal"
-                            break
+                            return "ball lost", f"{what}; stopped on the terminal"
                     else:
-                        stopped = "ball lost"
-                        error = (f"{what} and there is no terminal to ask whether to go on (--yes goes on "
-                                 "without asking)")
-                        break
+                        return "ball lost", (f"{what} and there is no terminal to ask whether to go on (--yes goes "
+                                             "on without asking)")
     except KeyboardInterrupt:
-        stopped = "interrupted"
+        return "interrupted", ""
     except Terminated:
-        stopped = "terminated"
-    finally:
-        restore()
-    on_disk = len({int(r["trial"]) for r in read_results(out / "results.csv")})
-    return {"done": on_disk, "total": len(plan.trials), "ran": on_disk - len(done),
-            "interrupted": stopped in ("interrupted", "terminated"), "stopped": stopped, "error": error,
-            "wall_s": time.perf_counter() - t0}
+        return "terminated", ""
+    return "", ""
 
 
 def exit_code(status: dict) -> int:
     """After the summary is written: 0, or 130/143 after a signal, or the one-line error."""
+    if status.get("not_started"):
+        sys.stderr.write(f"urbop sweep: {status['stopped']} before the first trial started; nothing was run\n")
     if status["stopped"] == "interrupted":
         return 130
     if status["stopped"] == "terminated":
         return 143
-    if status["stopped"] in ("error", "ball lost"):
+    if status["stopped"] in ("error", "ball lost") and not status.get("not_started"):
         left = status["total"] - status["done"]
         raise RobotError(f"{status['error']}; {status['done']}/{status['total']} trials done, --resume runs the "
                          f"other {left}")
