@@ -87,6 +87,10 @@ def test_sweep_sim_stops_at_a_lost_ball_without_a_terminal_and_resume_yes_runs_t
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is True and s["outcomes"]["fell_off"] == 1
     assert (out / "time-kp.png").exists() and (out / "paths-kp.png").exists()
+    # A trial's trace (and metrics) end with its last frame, not with the levelling after it.
+    from urbop.experiments.sweep import load_traces
+    tr = load_traces(out)[1]
+    assert 2.5 < tr[-1, 0] <= 3.1 and tr[0, 0] >= 0.0
 
 
 @pytest.mark.realtime

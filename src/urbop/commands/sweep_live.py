@@ -277,7 +277,9 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
     # The trial's trace from its start: the twin's true ball with --sim, the tracked ball on the arm.
     if sim_rig is not None:
         t0 = sim_rig.released_at if sim_rig.released_at is not None else result.started_s
-        h = [s for s in sim_rig.history if s.t_s >= t0]
+        # Up to the last frame the loop processed: not the levelling and stopping after it.
+        t_end = result.started_s + result.rows[-1]["t_s"] if result.rows else t0
+        h = [s for s in sim_rig.history if t0 <= s.t_s <= t_end]
         trace = np.array([[s.t_s - t0, s.x_m, s.y_m] for s in h], dtype=float).reshape(-1, 3)
         lost_at = None if sim_rig.fell_off_at is None else sim_rig.fell_off_at - t0
     else:
