@@ -270,6 +270,8 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
         write_json_atomic(out / "summary.json", summary)
     finally:
         if sim_rig is not None:
+            if source is not None and source is not rig.source:
+                source.close()
             sim_rig.stop()
     outcome = TrialOutcome(result.reason, result.error, summary=summary)
     if result.reason in ("interrupted", "terminated", "error"):
