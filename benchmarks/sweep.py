@@ -6,7 +6,8 @@ Prints, side by side (medians over the repeats, and the machine's load average, 
 shared machine's figures depend on it):
 
 1. the per-trial closed-loop simulator (urbop.sim.closedloop.simulate), PID, one process;
-2. the batch twin, PID, 256 trials in one process (one numpy batch);
+2. the batch twin, PID, 256 trials in one process (one numpy batch); and again with every
+   ``[mismatch]`` key set (the twin's truth per trial: what a robustness study costs);
 3. the paper's study through the sweep engine: 3 gains x 9 values x 4 corners x 5 seeds =
    540 trials of 10 s on ``--jobs`` local processes (plan, chunks, workers, results.csv);
 4. the CLI end to end: an 8 x 8 Kp/Kd grid from 4 corners (256 trials) with results.csv and
@@ -59,16 +60,24 @@ def per_trial(n: int) -> tuple[float, float]:
     return n / (time.perf_counter() - t), n / (_cpu() - c)
 
 
-def batch(n: int, controller: str = "pid") -> tuple[float, float]:
+# Every [mismatch] key set (as tests/test_sweep_batch.py's check against the per-trial simulator).
+MISMATCH = {"mismatch.camera_latency_s": 0.08, "mismatch.arm_latency_s": 0.05, "mismatch.rolling_resistance": 0.004,
+            "mismatch.ball_inertia": "solid", "mismatch.plate_level_error_deg": [0.3, -0.2],
+            "mismatch.calibration_scale_error": 0.03, "mismatch.calibration_rotation_deg": 2.0,
+            "mismatch.detector_noise_px": 1.5}
+
+
+def batch(n: int, controller: str = "pid", mismatch: bool = False) -> tuple[float, float]:
     from urbop.config import load_config
     from urbop.experiments.batch import TrialSpec, measurement_table, run_batch
     from urbop.experiments.sweep import CORNERS_MM, phase_for_seed
 
     cfg = load_config(None, {"sim.render": False, "control.controller": controller,
-                             "control.pid_preset": "paper" if controller == "pid" else "none"})
+                             "control.pid_preset": "paper" if controller == "pid" else "none",
+                             **(MISMATCH if mismatch else {})})
     table = measurement_table(cfg)
-    specs = [TrialSpec(cfg, (CORNERS_MM[i % 4][0] / 1e3, CORNERS_MM[i % 4][1] / 1e3), i, phase_for_seed(i, 1 / 3))
-             for i in range(n)]
+    specs = [TrialSpec.from_config(cfg, (CORNERS_MM[i % 4][0] / 1e3, CORNERS_MM[i % 4][1] / 1e3), i,
+                                   phase_for_seed(i, 1 / 3)) for i in range(n)]
     t, c = time.perf_counter(), _cpu()
     run_batch(specs, table=table)
     return n / (time.perf_counter() - t), n / (_cpu() - c)
@@ -132,6 +141,8 @@ def main() -> int:
     bt = [batch(256) for _ in range(reps)]
     print(f"  batch twin, PID, 256 trials, 1 process:       wall {med(bt, 0):7.1f}  cpu {med(bt, 1):7.1f} trials/s"
           f"   ({med(bt, 1) / med(pt, 1):.0f}x the per-trial, cpu)")
+    bm = [batch(256, mismatch=True) for _ in range(reps)]
+    print(f"  batch twin, PID, 256 trials, every [mismatch]: wall {med(bm, 0):7.1f}  cpu {med(bm, 1):7.1f} trials/s")
     ps = [paper_study(a.jobs) for _ in range(reps)]
     print(f"  paper study, 540 trials, {a.jobs} processes:        wall {med(ps, 0):7.1f}  cpu {med(ps, 2):7.1f} trials/s"
           f"   ({med(ps, 1):.1f} s wall; target >= 50 trials/s, < 15 s)")
