@@ -195,7 +195,8 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
               f"{r['fell_off']:5d}  {ts:>8s}")
     if len(summary) > 40:
         print(f"  ... {len(summary) - 40} more grid points in summary.csv")
-    print(f"  wrote {out}/: results.csv, summary.json, summary.csv" + "".join(", " + p for p in plots))
+    print(f"  wrote {out}/: results.csv, summary.json" + (", summary.csv" if summary else "")
+          + "".join(", " + p for p in plots))
     return {"summary": summary, "plots": plots, "rows": rows}
 
 
