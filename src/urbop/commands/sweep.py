@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/sweep-<time>)")
     from urbop.commands.sweep_rig import add_rig_flags
     add_rig_flags(p)          # --rig servo-4bar: commands/sweep_rig.py
+    from urbop.commands.sweep_live import add_live_flags
+    add_live_flags(p)
     p.set_defaults(func=run)
 
 
@@ -67,12 +69,19 @@ def _check_out(out: Path, resume: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from urbop.commands.sweep_rig import check_not_rig_flags, run_rig_sweep
+    from urbop.commands import sweep_live
     from urbop.experiments.sweep import PID_KEYS, make_plan, parse_set, parse_starts
 
     if getattr(args, "rig", None) == "servo-4bar":
         return run_rig_sweep(args)
     check_not_rig_flags(args)
-
+    live = sweep_live.is_live(args)
+    if live:
+        sweep_live.check_flags(args)
+    elif any(getattr(args, k, None) for k in ("sim_host", "camera", "calibration", "hsv", "place_timeout",
+                                               "yes", "quiet")):
+        raise ConfigError("--sim-host, --camera, --calibration, --hsv, --place-timeout, --yes and --quiet are for "
+                          "a sweep on the arm: add --robot-ip IP or --sim, or drop them")
     if args.seeds is not None and args.seeds < 1:
         raise ConfigError("--seeds must be at least 1")
     if args.jobs is not None and args.jobs < 1:
@@ -100,12 +109,22 @@ def run(args: argparse.Namespace) -> int:
     if any(p.key in PID_KEYS for p in params) and cfg.control.controller != "pid":
         raise ConfigError(f"--set {params[0].name}: PID gains need --controller pid, not {cfg.control.controller!r}")
     starts = parse_starts(args.starts) if args.starts else ((cfg.sim.start_mm[0], cfg.sim.start_mm[1]),)
-    plan = make_plan(cfg, params, starts, 1 if args.seeds is None else args.seeds, phase_s=args.phase)
+    if live:
+        sweep_live.check_config(cfg, args)
+    plan = make_plan(cfg, params, starts, 1 if args.seeds is None else args.seeds,
+                     phase_s=math.nan if live else args.phase,
+                     run_on=("virtual arm" if args.sim else "arm") if live else "twin")
     out = args.out or default_out("sweep")
     from urbop.outdir import check_out_dir
     check_out_dir(out)       # a file or an unwritable place
     _check_out(out, args.resume)
     out.mkdir(parents=True, exist_ok=True)
+    if live:
+        status = sweep_live.run_live_sweep(plan, out, args)
+        if status.get("not_started"):
+            return sweep_live.exit_code(status)
+        _report(plan, out, status, f"{plan.cfg.control.controller} sweep on the {plan.run_on}")
+        return sweep_live.exit_code(status)
     status = _execute(plan, out, args, f"urbop sweep ({len(plan.trials)} trials)")
     _report(plan, out, status)
     return 130 if status["interrupted"] else 0
@@ -161,6 +180,7 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
     write_json_atomic(out / "summary.json", {
         "trials": status["total"], "finished": status["done"], "interrupted": status["interrupted"],
         "complete": status["done"] == status["total"], "wall_s_this_run": status.get("wall_s"),
+        "run_on": plan.run_on, "stopped": status.get("stopped") or None, "mismatch": _mismatch(c),
         "controller": c.control.controller, "duration_s": c.sim.duration_s, "render": c.sim.render,
         "actuator": {"mode": c.actuator.mode, "rate_hz": c.actuator.rate_hz}, "outcomes": counts,
         "params": [{"name": p.name, "key": p.key, "values_si": list(p.values_si), "paper_unit": p.paper}
@@ -168,7 +188,8 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
         "starts_mm": [list(s) for s in plan.starts_mm], "seeds": len(plan.seeds),
         "metrics": "settled: within 1 cm for the whole last steady_window_s and never off the plate "
                    "(urbop.experiments.metrics)", "summary": summary, "plots": plots})
-    state = "interrupted: --resume continues it" if status["interrupted"] else "complete"
+    state = ("interrupted: --resume continues it" if status["interrupted"] else "complete"
+             if status["done"] == status["total"] else "stopped: --resume continues it")
     print(f"urbop sweep: {status['done']}/{status['total']} trials ({status['ran']} run now in "
           f"{status.get('wall_s', math.nan):.1f} s, {state}); {c.control.controller}, {c.sim.duration_s:g} s each")
     names = [p.name for p in plan.params]
@@ -180,8 +201,15 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
               f"{r['fell_off']:5d}  {ts:>8s}")
     if len(summary) > 40:
         print(f"  ... {len(summary) - 40} more grid points in summary.csv")
-    print(f"  wrote {out}/: results.csv, summary.json, summary.csv" + "".join(", " + p for p in plots))
+    print(f"  wrote {out}/: results.csv, summary.json" + (", summary.csv" if summary else "")
+          + "".join(", " + p for p in plots))
     return {"summary": summary, "plots": plots, "rows": rows}
+
+
+def _mismatch(cfg) -> dict:
+    """The [mismatch] keys set (the twin's truth where it differs from the nominal configuration)."""
+    from urbop.commands.sim import mismatch_changes
+    return mismatch_changes(cfg)
 
 
 PAPER_BASE = {"kp": 1.4, "kd": 3.7, "ki": 0.13}
