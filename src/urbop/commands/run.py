@@ -543,7 +543,10 @@ def _summary(cfg: Config, result, rig, live: bool, controller=None) -> dict[str,
         summary["mismatch"] = {"config": cfg.to_dict()["mismatch"], "truth": rig.truth.describe(),
                                "applied": list(RUN_SIM_MISMATCH)}
     if rig is not None and rig.released_at is not None:
-        h = [s for s in rig.history if s.t_s >= rig.released_at]
+        # Up to the last frame the loop processed: the levelling and stopping after the run are
+        # not the controller's doing (they turned a 0.8 mm steady-state error into 2.3 mm).
+        t_end = result.started_s + result.rows[-1]["t_s"] if result.rows else math.inf
+        h = [s for s in rig.history if rig.released_at <= s.t_s <= t_end]
         if h:
             t = np.array([s.t_s - rig.released_at for s in h])
             err = np.array([[s.x_m - setpoint[0], s.y_m - setpoint[1]] for s in h])

@@ -293,8 +293,7 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
     m = trial_metrics(trace[:, 0], trace[:, 1], trace[:, 2], sp, cfg.sim.duration_s, lost_at,
                       window_s=cfg.sim.steady_window_s)
     outcome.metrics, outcome.trace = m.to_dict(), trace
-    # The sweep's row, beside the run's own summary (whose figures on the twin take in the
-    # rig's history up to its stop, the levelling included).
+    # The sweep's row, beside the run's own summary (the same cut at the last processed frame).
     summary["sweep_trial"] = {"metrics": outcome.metrics, "trace_source": "twin truth" if sim_rig is not None
                               else "tracked ball", "trace_end_s": float(trace[-1, 0]) if len(trace) else None}
     write_json_atomic(out / "summary.json", summary)
