@@ -122,3 +122,61 @@ def check_outputs(out: Path, produces, args: argparse.Namespace, *, record: Path
     prepare_out_dir(out, produces, overwrite=getattr(args, "overwrite", False), command=command)
     if record is not None:
         check_out_dir(record, flag="--record")
+
+
+def add_view_flags(p: argparse.ArgumentParser, what: str = "the run") -> None:
+    """--view [PORT] and --view-host ADDR (the live view in the browser, urbop[view])."""
+    from urbop.view.server import view_port
+
+    p.add_argument("--view", metavar="PORT", nargs="?", const=0, default=None, type=view_port,
+                   help=f"watch {what} in a browser: serve the live view on 127.0.0.1:PORT (0 or no PORT: a free "
+                        "port; the URL is printed). Needs pip install 'urbop[view]'")
+    p.add_argument("--view-host", metavar="ADDR", default=None,
+                   help="loopback address for --view (127.x.y.z or ::1; default 127.0.0.1)")
+
+
+def start_view(args: argparse.Namespace, kind: str, meta: dict[str, Any], *, command: str, can_stop: bool = True):
+    """Start the live view of --view (before any robot work: a port in use is one line and exit
+    2), print its URL; returns ``(feed, server)``, or ``(None, None)`` without --view, when the
+    loops do no view work at all. With ``can_stop``, the page's STOP button ends the command
+    through the same path as Ctrl-C: SIGINT to the main thread."""
+    view = getattr(args, "view", None)
+    host = getattr(args, "view_host", None)
+    if view is None:
+        if host is not None:
+            raise ConfigError("--view-host sets where --view serves: add --view [PORT], or drop --view-host")
+        return None, None
+    from urbop.view.feed import ViewFeed
+    from urbop.view.server import ViewServer, check_view_host
+
+    server = ViewServer(ViewFeed(kind, meta), check_view_host(host) if host is not None else "127.0.0.1", view)
+    if can_stop:
+        server.feed.allow_stop(_interrupt_main)
+    url = server.start()
+    import sys
+    sys.stdout.write(f"{command}: live view at {url}" + (" (STOP on the page ends the run as Ctrl-C does)"
+                                                        if can_stop else "") + "\n")
+    sys.stdout.flush()
+    return server.feed, server
+
+
+def _interrupt_main() -> None:
+    """What Ctrl-C does: SIGINT delivered to the main thread (its handler raises
+    KeyboardInterrupt there, waking it from a sleep or a blocking read)."""
+    import signal
+    import threading
+
+    signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+
+
+def close_view(feed, server, outcome: str | None = None, ok: bool = False) -> None:
+    """Tell the page how it ended (if nobody did yet) and stop the server."""
+    if server is None:
+        return
+    if feed.outcome is None:
+        import sys
+        exc = sys.exc_info()[1]
+        text = outcome or ("interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt)
+                           else f"ended with an error: {exc}" if exc is not None else "ended")
+        feed.finish(text, ok)
+    server.close()

@@ -10,7 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from urbop.commands.flags import add_config_flags, add_record_flags, check_outputs, default_out, overrides_from_args
+from urbop.commands.flags import (add_config_flags, add_record_flags, add_view_flags, check_outputs, close_view,
+                                  default_out, overrides_from_args, start_view)
 from urbop.config import Config, load_config
 from urbop.errors import ConfigError, RobotError, UrbopError
 from urbop.outdir import add_overwrite_flag
@@ -44,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="loopback address for the virtual controller (default: a free one)")
     p.add_argument("--quiet", action="store_true", help="no live status lines")
     add_record_flags(p, "live_video")
+    add_view_flags(p)
     add_overwrite_flag(p)
     p.set_defaults(func=run)
 
@@ -91,9 +93,36 @@ def _run(args: argparse.Namespace) -> int:
     out = args.out or default_out("run-sim" if args.sim else "run")
     check_outputs(out, OUTPUTS, args, record=getattr(args, "record", None), command="run")
     out.mkdir(parents=True, exist_ok=True)
-    if args.sim:
-        return _run_sim(cfg, args, out)
-    return _run_live(cfg, args, out)
+    # The view binds before any robot work (a port in use is refused here, with exit 2).
+    feed, server = start_view(args, "run-sim" if args.sim else "run", _view_meta(cfg, args), command="urbop run")
+    try:
+        if args.sim:
+            return _run_sim(cfg, args, out, feed)
+        return _run_live(cfg, args, out, feed)
+    finally:
+        close_view(feed, server)
+
+
+def _view_meta(cfg: Config, args: argparse.Namespace) -> dict[str, Any]:
+    rate = cfg.actuator.rate_hz if cfg.actuator.mode == "move" else cfg.actuator.servo_rate_hz
+    where = "the simulated twin" if args.sim else f"the UR3e at {args.robot_ip}"
+    return {"title": f"urbop run on {where}" + (" (DRY RUN: nothing is sent to the arm)" if args.dry_run else ""),
+            "plate_mm": [1000 * cfg.plate.size_x_m, 1000 * cfg.plate.size_y_m],
+            "setpoint_mm": list(cfg.control.setpoint_mm), "max_tilt_deg": cfg.limits.max_tilt_deg,
+            "actuator": f"{cfg.actuator.mode}, {rate:g} Hz", "controller": cfg.control.controller}
+
+
+def _view_hooks(feed, writers) -> dict[str, Any]:
+    """run_loop's hooks with the live view: the loop's steps and events also go to the feed
+    (nothing at all without --view)."""
+    if feed is None:
+        return {"on_event": writers.event}
+
+    def event(kind: str, data: dict[str, Any]) -> None:
+        writers.event(kind, data)
+        feed.event(kind, str(data.get("message") or data.get("reason") or data.get("error") or ""))
+
+    return {"on_event": event, "on_view": feed.loop_step}
 
 
 # The [mismatch] keys the real-time twin of run --sim applies (its physics); the others
@@ -115,7 +144,7 @@ def _check_mismatch(cfg: Config, sim: bool) -> None:
 
 
 # -- live -----------------------------------------------------------------------------------
-def _run_live(cfg: Config, args: argparse.Namespace, out: Path) -> int:
+def _run_live(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int:
     from urbop.control.controller import make_controller
     from urbop.robot.run import print_status, run_loop
     from urbop.vision.calibration import load_calibration, load_hsv
@@ -148,8 +177,8 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path) -> int:
             status = None if args.quiet else (_dry_status if args.dry_run else print_status)
             result = run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
                               controller=controller, duration_s=args.duration, dry_run=args.dry_run,
-                              on_frame=writers.frame, on_tick=writers.tick, on_event=writers.event,
-                              status=status, on_step=writers.step)
+                              on_frame=writers.frame, on_tick=writers.tick, status=status,
+                              on_step=writers.step, **_view_hooks(feed, writers))
         except UrbopError as exc:
             _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
             raise
@@ -164,8 +193,9 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path) -> int:
     if dry is not None:
         summary.update(dry.summary(cfg, geom))
         dry.plot(out / "dry_run.png", cfg, geom)
+    _view_summary(summary, feed)
     writers.write_summary(summary)
-    _finish(out, cfg, result, summary, None, writers.record)
+    _finish(out, cfg, result, summary, None, writers.record, feed)
     return _exit_code(result)
 
 
@@ -203,7 +233,8 @@ def _run_check(cfg: Config, args: argparse.Namespace) -> int:
     if args.sim:
         raise ConfigError("--check is the pre-flight of a real robot: use it with --robot-ip IP, not --sim")
     for flag, given in (("--dry-run", args.dry_run), ("--record", getattr(args, "record", None) is not None),
-                        ("--duration", args.duration is not None)):
+                        ("--duration", args.duration is not None),
+                        ("--view", getattr(args, "view", None) is not None or args.view_host is not None)):
         if given:
             raise ConfigError(f"--check runs only the pre-flight and moves nothing: {flag} has no meaning with it")
     t0 = time.monotonic()
@@ -244,7 +275,7 @@ def _run_check(cfg: Config, args: argparse.Namespace) -> int:
 
 
 # -- the simulated twin ---------------------------------------------------------------------
-def _run_sim(cfg: Config, args: argparse.Namespace, out: Path) -> int:
+def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int:
     from urbop.control.controller import make_controller
     from urbop.robot.run import print_status, run_loop
     from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
@@ -297,7 +328,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path) -> int:
                 result = run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
                                   controller=controller, duration_s=duration,
                                   dry_run=args.dry_run, on_frame=writers.frame, on_tick=writers.tick,
-                                  on_event=writers.event,
+                                  **_view_hooks(feed, writers),
                                   status=None if args.quiet else (_dry_status if args.dry_run else print_status),
                                   truth=lambda f: f.truth, stop_check=stop_check, on_started=rig.release,
                                   on_step=writers.step)
@@ -316,8 +347,9 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path) -> int:
     if dry is not None:
         summary.update(dry.summary(cfg, geom))
         dry.plot(out / "dry_run.png", cfg, geom)
+    _view_summary(summary, feed)
     writers.write_summary(summary)
-    _finish(out, cfg, result, summary, rig, writers.record)
+    _finish(out, cfg, result, summary, rig, writers.record, feed)
     return _exit_code(result)
 
 
@@ -572,7 +604,15 @@ def _percentiles(values: list[float]) -> dict[str, float] | None:
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def _finish(out: Path, cfg: Config, result, summary: dict[str, Any], rig, record=None) -> None:
+def _view_summary(summary: dict[str, Any], feed) -> None:
+    if feed is not None:
+        summary["view"] = {"stopped_from_page": feed.stop_requested_s is not None,
+                           "frames_published": feed.frames_published}
+        if feed.stop_requested_s is not None and summary.get("reason") == "interrupted":
+            summary["reason_detail"] = "STOP pressed on the live view page (the same path as Ctrl-C)"
+
+
+def _finish(out: Path, cfg: Config, result, summary: dict[str, Any], rig, record=None, feed=None) -> None:
     from urbop.runio import write_json_atomic
 
     write_json_atomic(out / "summary.json", summary)
@@ -582,7 +622,10 @@ def _finish(out: Path, cfg: Config, result, summary: dict[str, Any], rig, record
         arm = "DRY RUN: nothing was sent to the arm"
     else:
         arm = arm_state_line(result.streamer)
-    print(f"urbop run: stopped ({result.reason}{': ' + result.error if result.error else ''}); {arm}")
+    stopped = f"stopped ({result.reason}{': ' + result.error if result.error else ''}); {arm}"
+    if feed is not None and feed.stop_requested_s is not None:
+        stopped = stopped.replace("stopped (interrupted)", "stopped (interrupted: STOP on the view page)", 1)
+    print(f"urbop run: {stopped}")
     if "settling_time_1cm_s" in summary:
         if summary.get("fell_off"):
             print(f"  FAILED: the ball fell off the plate at {summary['fell_off_at_s']:.2f} s after release")
@@ -609,6 +652,10 @@ def _finish(out: Path, cfg: Config, result, summary: dict[str, Any], rig, record
           + (", ur_rtde.log (what ur_rtde printed)" if log.exists() and log.stat().st_size else ""))
     if record is not None:
         print(f"  {record.describe()}")
+    if feed is not None:
+        feed.finish(f"urbop run: {stopped}; wrote {out}/summary.json",
+                    result.reason != "error" and bool(result.streamer.get("arm_stopped")),
+                    reason=result.reason, arm_stopped=bool(result.streamer.get("arm_stopped")))
 
 
 def arm_state_line(s: dict[str, Any]) -> str:

@@ -136,12 +136,14 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
              truth: Callable[[Any], tuple[float, float]] | None = None,
              stop_check: Callable[[], str] | None = None,
              on_started: Callable[[], None] | None = None,
-             on_step: Callable[[LoopStep], None] | None = None) -> RunResult:
+             on_step: Callable[[LoopStep], None] | None = None,
+             on_view: Callable[[LoopStep, Any, RunResult], None] | None = None) -> RunResult:
     """Run until ``duration_s`` (None: until the source ends or Ctrl-C). See the module doc.
 
     ``on_step`` sees each processed frame as a :class:`~urbop.loop.step.LoopStep` (pixels,
     detection, the exact controller input and output, what went to the mailbox): the run
-    record's hook."""
+    record's hook. ``on_view`` sees the same step with the streamer's status and the loop's
+    counters (the live view's feed; absent, the loop does no work for a view)."""
     result = RunResult()
     event = on_event or (lambda kind, data: None)
     limits = EnvelopeLimits.from_config(cfg.limits)
@@ -232,8 +234,12 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
             result.rows.append(row)
             if on_frame is not None:
                 on_frame(row, frame)
-            if on_step is not None:
-                on_step(LoopStep(frame.index, frame.image, det, meas, out, mode, sent_tilt, row))
+            if on_step is not None or on_view is not None:
+                step = LoopStep(frame.index, frame.image, det, meas, out, mode, sent_tilt, row)
+                if on_step is not None:
+                    on_step(step)
+                if on_view is not None:
+                    on_view(step, st, result)
             if status is not None and t_done >= next_status:
                 next_status = t_done + status_interval_s
                 status(_status_line(result, row, streamer, t_done))

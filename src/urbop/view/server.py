@@ -1,0 +1,317 @@
+"""The live view's HTTP server: aiohttp on a loopback address, in a thread of its own.
+
+It serves the page (``static/``, shipped with the package), a WebSocket ``/ws`` that pushes
+the feed's news about 15 times a second and the newest camera frame as a downscaled JPEG
+whenever the page has acknowledged the previous one (so a slow page gets fewer frames, never a
+queue), ``/stats.json`` (what was sent, dropped, and the page latency), and ``POST /stop``, the
+only request that changes anything: it ends the run through the same path as Ctrl-C. Frames
+are encoded here, in the server's thread, and only when a page wants one: the loop that
+publishes them does no work for the page.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import ipaddress
+import json
+import math
+import threading
+import time
+from collections import deque
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from urbop.errors import ConfigError
+from urbop.view.feed import ViewFeed
+
+FRAME_MAX_WIDTH_PX = 640      # the page's picture (downscaled from the camera's)
+FRAME_MAX_FPS = 15.0
+JPEG_QUALITY = 75
+UPDATE_HZ = 15.0
+ACK_TIMEOUT_S = 2.0           # a page that never acknowledges still gets a frame this often
+STATIC_FILES = {"index.html": "text/html", "app.js": "application/javascript",
+                "plot.js": "application/javascript", "style.css": "text/css"}
+
+
+def check_view_host(host: str) -> str:
+    """``--view-host``: a loopback address only (127.0.0.0/8 or ::1); anything else refused."""
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        addr = None
+    if addr is None or not addr.is_loopback:
+        raise ConfigError(f"--view-host must be a loopback address (127.x.y.z or ::1): the view serves this "
+                          f"machine only; got {host!r}")
+    return host
+
+
+def view_port(text: str) -> int:
+    """``--view [PORT]``: 0 (a free port) to 65535."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: a free one), got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: a free one), got {text!r}")
+    return v
+
+
+def _static(name: str) -> bytes:
+    return resources.files("urbop.view").joinpath("static", name).read_bytes()
+
+
+class ViewServer:
+    """``start()`` binds (or raises :class:`ConfigError` in one line) and returns the URL;
+    ``close()`` lets connected pages see the outcome, then stops the server and its thread."""
+
+    def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.feed = feed
+        self.host = check_view_host(host)
+        self.port = port
+        self.url = ""
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._runner: Any = None
+        self._stopping: asyncio.Event | None = None
+        self._clients: set[Any] = set()
+        self._jpeg_cache: tuple[int, bytes, dict[str, Any]] | None = None
+        # Figures for /stats.json and the benchmark.
+        self.frames_sent = 0
+        self.encode_s: deque[float] = deque(maxlen=2000)
+        self.page_latency_s: deque[float] = deque(maxlen=5000)   # capture -> the page's "drawn" reply
+        self.pages_seen = 0
+
+    # -- life ---------------------------------------------------------------------------------
+    def start(self) -> str:
+        try:
+            import aiohttp  # noqa: F401
+            from aiohttp import web  # noqa: F401
+        except ImportError:
+            raise ConfigError("--view needs the aiohttp package: pip install 'urbop[view]'") from None
+        ready: dict[str, Any] = {}
+        started = threading.Event()
+        self._thread = threading.Thread(target=self._serve, args=(ready, started), name="urbop-view", daemon=True)
+        self._thread.start()
+        started.wait(10.0)
+        if "error" in ready:
+            self._thread.join(2.0)
+            raise ready["error"]
+        if "url" not in ready:
+            raise ConfigError(f"--view: the server on {self.host} did not start within 10 s")
+        self.url = ready["url"]
+        return self.url
+
+    def _serve(self, ready: dict[str, Any], started: threading.Event) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(self._bind(ready))
+        except OSError as exc:
+            in_use = exc.errno == errno.EADDRINUSE
+            ready["error"] = ConfigError(
+                f"--view {self.port}: " + (f"port {self.port} on {self.host} is already in use; give another "
+                                           f"port, or --view 0 for a free one" if in_use else
+                                           f"cannot serve on {self.host}:{self.port} ({exc.strerror or exc})"))
+            started.set()
+            loop.close()
+            return
+        started.set()
+        try:
+            loop.run_until_complete(self._stopping.wait())
+            loop.run_until_complete(self._runner.cleanup())
+        finally:
+            loop.close()
+
+    async def _bind(self, ready: dict[str, Any]) -> None:
+        from aiohttp import web
+
+        self._stopping = asyncio.Event()
+        app = web.Application()
+        app.router.add_get("/", self._index)
+        app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_get("/stats.json", self._stats)
+        app.router.add_get("/favicon.ico", self._no_icon)
+        app.router.add_post("/stop", self._stop)
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port, reuse_address=False)
+        try:
+            await site.start()
+        except OSError:
+            await self._runner.cleanup()
+            raise
+        sock = site._server.sockets[0]                 # the real port when 0 was asked
+        self.port = sock.getsockname()[1]
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        ready["url"] = f"http://{host}:{self.port}/"
+
+    def close(self, linger_s: float = 1.5) -> None:
+        """Give connected pages up to ``linger_s`` to receive the outcome, then stop."""
+        if self._loop is None or self._thread is None or not self._thread.is_alive():
+            return
+        t_end = time.monotonic() + linger_s
+        while self._clients and time.monotonic() < t_end:
+            if all(getattr(ws, "_urbop_outcome_sent", False) for ws in list(self._clients)):
+                break
+            time.sleep(0.05)
+        loop = self._loop
+
+        async def shut() -> None:
+            for ws in list(self._clients):
+                await ws.close()
+            self._stopping.set()
+
+        try:
+            asyncio.run_coroutine_threadsafe(shut(), loop).result(3.0)
+        except Exception:  # noqa: BLE001 - the loop is gone already: nothing left to stop
+            pass
+        self._thread.join(3.0)
+
+    # -- handlers -----------------------------------------------------------------------------
+    async def _index(self, request):
+        from aiohttp import web
+        return web.Response(body=_static("index.html"), content_type="text/html",
+                            headers={"Cache-Control": "no-store"})
+
+    async def _static(self, request):
+        from aiohttp import web
+        name = request.match_info["name"]
+        if name not in STATIC_FILES:
+            raise web.HTTPNotFound()
+        return web.Response(body=_static(name), content_type=STATIC_FILES[name], headers={"Cache-Control": "no-store"})
+
+    async def _no_icon(self, request):
+        from aiohttp import web
+        return web.Response(status=204)
+
+    async def _stats(self, request):
+        from aiohttp import web
+        return web.json_response(self.stats())
+
+    async def _stop(self, request):
+        """STOP: the one request that acts. A page of another origin cannot send it (the custom
+        header makes a cross-origin request need a CORS pre-flight, which this server never grants)."""
+        from aiohttp import web
+        if request.headers.get("X-Urbop-Stop") != "1":
+            return web.json_response({"result": "refused: not sent by the view page"}, status=403)
+        result = self.feed.request_stop()
+        return web.json_response({"result": result}, status=200 if result in ("stopping", "already stopping") else 409)
+
+    async def _ws(self, request):
+        from aiohttp import WSMsgType, web
+
+        ws = web.WebSocketResponse(heartbeat=None, max_msg_size=1 << 16)
+        await ws.prepare(request)
+        self._clients.add(ws)
+        self.pages_seen += 1
+        client = {"acked": True, "sent_seq": 0, "sent_at": 0.0, "capture": {}}
+
+        async def reader() -> None:
+            async for msg in ws:
+                if msg.type != WSMsgType.TEXT:
+                    continue
+                try:
+                    m = json.loads(msg.data)
+                except ValueError:
+                    continue
+                if m.get("type") == "drawn":
+                    seq = int(m.get("seq", -1))
+                    cap = client["capture"].pop(seq, None)
+                    if cap is not None:
+                        self.page_latency_s.append(time.monotonic() - cap)
+                    if seq == client["sent_seq"]:
+                        client["acked"] = True
+
+        read_task = asyncio.ensure_future(reader())
+        counters = [0, 0, 0]
+        try:
+            await ws.send_str(json.dumps({"type": "hello", "kind": self.feed.kind, "meta": self.feed.meta},
+                                         allow_nan=False, default=_json_default))
+            period = 1.0 / UPDATE_HZ
+            min_frame_gap = 1.0 / FRAME_MAX_FPS
+            while not ws.closed and not read_task.done():
+                t0 = time.monotonic()
+                upd = self.feed.update_since(*counters)
+                if upd["samples"]:
+                    counters[0] = upd["samples"][-1][0]
+                if upd["events"]:
+                    counters[1] = upd["events"][-1]["seq"]
+                counters[2] = upd["sweep_n"]
+                latest = self.feed.latest_frame()
+                frame_due = (latest is not None and latest[0] != client["sent_seq"]
+                             and (client["acked"] or t0 - client["sent_at"] > ACK_TIMEOUT_S)
+                             and t0 - client["sent_at"] >= min_frame_gap * 0.9)
+                jpeg = None
+                if frame_due:
+                    seq, jpeg, info = self._jpeg(latest)
+                    upd["frame"] = {**info, "seq": seq, "age_ms": 1000 * (time.monotonic() - latest[2])}
+                await ws.send_str(json.dumps(upd, allow_nan=False, default=_json_default))
+                if jpeg is not None:
+                    await ws.send_bytes(jpeg)
+                    client["capture"][latest[0]] = latest[2]
+                    if len(client["capture"]) > 8:
+                        client["capture"].pop(min(client["capture"]))
+                    client.update(acked=False, sent_seq=latest[0], sent_at=t0)
+                    self.frames_sent += 1
+                if upd["outcome"] is not None:
+                    ws._urbop_outcome_sent = True
+                await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+        except (ConnectionResetError, asyncio.CancelledError):
+            pass
+        finally:
+            read_task.cancel()
+            self._clients.discard(ws)
+        return ws
+
+    # -- frames -------------------------------------------------------------------------------
+    def _jpeg(self, latest: tuple[int, Any, float, dict[str, Any]]) -> tuple[int, bytes, dict[str, Any]]:
+        """The frame downscaled and JPEG-encoded (once per frame, whatever the number of pages);
+        the detection goes with it as numbers, drawn by the page."""
+        seq, image, _, overlay = latest
+        if self._jpeg_cache is not None and self._jpeg_cache[0] == seq:
+            return self._jpeg_cache
+        import cv2
+
+        t0 = time.perf_counter()
+        h, w = image.shape[:2]
+        scale = min(1.0, FRAME_MAX_WIDTH_PX / float(w))
+        small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA) if scale < 1.0 else image
+        if small.dtype != np.uint8:
+            small = np.clip(small, 0, 255).astype(np.uint8)
+        ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        self.encode_s.append(time.perf_counter() - t0)
+        info = {"width_px": int(w), "height_px": int(h), "scale": scale,
+                "overlay": {k: (v if isinstance(v, (str, bool)) else (float(v) if v is not None and
+                                                                      math.isfinite(float(v)) else None))
+                            for k, v in overlay.items()}}
+        self._jpeg_cache = (seq, buf.tobytes() if ok else b"", info)
+        return self._jpeg_cache
+
+    def stats(self) -> dict[str, Any]:
+        lat = sorted(self.page_latency_s)
+        enc = sorted(self.encode_s)
+
+        def pct(a: list[float], q: float) -> float | None:
+            return 1000 * a[min(len(a) - 1, int(q * (len(a) - 1) + 0.5))] if a else None
+
+        return {"frames_published": self.feed.frames_published, "frames_sent": self.frames_sent,
+                "pages_seen": self.pages_seen, "pages_open": len(self._clients),
+                "page_latency_ms": {"n": len(lat), "median": pct(lat, 0.5), "p99": pct(lat, 0.99)},
+                "encode_ms": {"n": len(enc), "median": pct(enc, 0.5), "p99": pct(enc, 0.99)}}
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        v = o.item()
+        return v if not isinstance(v, float) or math.isfinite(v) else None
+    if isinstance(o, (tuple, set)):
+        return list(o)
+    return str(o)

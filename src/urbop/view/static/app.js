@@ -1,0 +1,166 @@
+// The urbop live view: one WebSocket for everything; a frame is drawn, then acknowledged
+// ("drawn"), and the server sends the next one only after that, so a slow page sees fewer
+// frames instead of a queue. STOP is the only request that acts (POST /stop).
+"use strict";
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const view = window.urbopView = { framesShown: 0, samples: 0, lastT: null, outcome: null, kind: "", meta: {} };
+  const deg = 180 / Math.PI;
+  let pos, tilt, plate, heat, pendingFrame = null, sweepRows = [], sweepInfo = null, meta = {};
+
+  function setup(hello) {
+    meta = view.meta = hello.meta || {};
+    view.kind = hello.kind;
+    $("kind").textContent = hello.kind;
+    $("title").textContent = meta.title || "";
+    const maxTilt = meta.max_tilt_deg || null;
+    pos = new UPlot.TimeChart($("pos"), { minSpan: 10, series: [
+      { label: "x measured", color: "#2563eb" }, { label: "y measured", color: "#16a34a" }] });
+    tilt = new UPlot.TimeChart($("tilt"), { minSpan: 1, limits: maxTilt ? [-maxTilt, maxTilt] : null, series: [
+      { label: "x commanded", color: "#2563eb", dash: [5, 3] }, { label: "y commanded", color: "#16a34a", dash: [5, 3] },
+      { label: "x reported", color: "#1e3a8a" }, { label: "y reported", color: "#14532d" }] });
+    plate = new UPlot.PlatePlot($("plate"), meta.plate_mm || [200, 130], meta.setpoint_mm || [0, 0]);
+    if (meta.positions_unit) plate.unit = meta.positions_unit;
+    heat = new UPlot.HeatMap($("heat"));
+    if (hello.kind === "sweep") { $("sweep-box").hidden = false; $("camera-box").hidden = true; }
+  }
+
+  function drawFrame(info, blob) {
+    createImageBitmap(blob).then((bmp) => {
+      const c = $("camera"), g = c.getContext("2d");
+      if (c.width !== bmp.width || c.height !== bmp.height) { c.width = bmp.width; c.height = bmp.height; }
+      g.drawImage(bmp, 0, 0);
+      const o = info.overlay || {}, s = info.scale || 1, det = $("det");
+      if (o.found && o.u_px !== null) {
+        g.strokeStyle = "#22d3ee"; g.lineWidth = 2;
+        g.beginPath(); g.arc(o.u_px * s, o.v_px * s, Math.max(2, (o.r_px || 0) * s), 0, 2 * Math.PI); g.stroke();
+        g.strokeStyle = "#f43f5e";
+        g.beginPath(); g.moveTo(o.u_px * s - 6, o.v_px * s); g.lineTo(o.u_px * s + 6, o.v_px * s);
+        g.moveTo(o.u_px * s, o.v_px * s - 6); g.lineTo(o.u_px * s, o.v_px * s + 6); g.stroke();
+        det.textContent = `found: centre (${o.u_px.toFixed(1)}, ${o.v_px.toFixed(1)}) px, radius ${(o.r_px || 0).toFixed(1)} px`;
+        det.className = "det found";
+      } else if (o.found === false) {
+        det.textContent = `not found: ${o.reason || "no reason given"}`; det.className = "det missing";
+      } else { det.textContent = "no detection for this frame"; det.className = "det"; }
+      $("frame-info").textContent = `${info.width_px}x${info.height_px} shown at ${bmp.width}x${bmp.height}, frame ${info.seq}`;
+      bmp.close();
+      view.framesShown++;
+      c.dataset.frames = String(view.framesShown);
+      requestAnimationFrame(() => send({ type: "drawn", seq: info.seq }));
+    }).catch(() => send({ type: "drawn", seq: info.seq }));
+  }
+
+  const STATE_NAMES = [["t_s", "time (s)"], ["mailbox", "mode"], ["actuator", "arm streaming"], ["controller", "controller"],
+    ["camera_hz", "camera (Hz)"], ["arm_hz", "streamer (Hz)"], ["frames", "frames"], ["dropped", "dropped"],
+    ["overruns", "overruns"], ["fault", "fault"], ["progress", "progress"], ["speed", "speed"]];
+  function showState(st) {
+    const rows = [];
+    const all = Object.assign({ actuator: meta.actuator, controller: meta.controller }, st);
+    for (const [k, name] of STATE_NAMES) {
+      const v = all[k];
+      if (v === undefined || v === null || v === "") continue;
+      rows.push(`<tr><td>${name}</td><td>${typeof v === "number" ? UPlot.fmt(Math.round(v * 100) / 100) : v}</td></tr>`);
+    }
+    $("state").innerHTML = rows.join("");
+  }
+
+  function showSweep() {
+    const info = sweepInfo || { params: [] };
+    const params = info.params || [];
+    $("sweep-count").textContent = `${sweepRows.length} of ${info.trials || "?"} trials`;
+    const groups = new Map();
+    for (const r of sweepRows) {
+      const key = params.map((p) => r[p.key]).join(",");
+      if (!groups.has(key)) groups.set(key, { vals: params.map((p) => r[p.key]), rows: [] });
+      groups.get(key).rows.push(r);
+    }
+    const median = (a) => { if (!a.length) return null; const s = [...a].sort((x, y) => x - y); const m = s.length >> 1; return s.length % 2 ? s[m] : (s[m - 1] + s[m]) / 2; };
+    const stat = (g) => {
+      const settled = g.rows.filter((r) => r.settled === 1 || r.settled === "1" || r.settled === true);
+      const times = settled.map((r) => r.settling_time_1cm_s).filter((v) => v !== null && Number.isFinite(v));
+      return { n: g.rows.length, settled: settled.length, t: median(times),
+               fell: g.rows.filter((r) => r.fell_off === 1 || r.fell_off === "1" || r.fell_off === true).length };
+    };
+    const head = params.map((p) => `<th>${p.name}${p.unit ? " (" + p.unit + ")" : ""}</th>`).join("");
+    const body = [...groups.values()].map((g) => {
+      const s = stat(g);
+      return `<tr>${g.vals.map((v, i) => `<td>${UPlot.fmt(params[i].paper ? v / 0.068 : v)}</td>`).join("")}<td>${s.settled}/${s.n}</td><td>${s.fell}</td><td>${s.t === null ? "-" : s.t.toFixed(2)}</td></tr>`;
+    }).join("");
+    $("sweep-table").innerHTML = `<tr>${head}<th>settled</th><th>fell off</th><th>settle 1 cm (median, s)</th></tr>${body}`;
+    const multi = params.filter((p) => (p.values || []).length >= 2);
+    if (multi.length >= 2) {
+      const px = multi[0], py = multi[1];
+      const lut = new Map();
+      for (const g of groups.values()) {
+        const i = px.values.indexOf(g.vals[params.indexOf(px)]), j = py.values.indexOf(g.vals[params.indexOf(py)]);
+        if (i < 0 || j < 0) continue;
+        const k = `${i},${j}`; if (!lut.has(k)) lut.set(k, { rows: [] }); lut.get(k).rows.push(...g.rows);
+      }
+      const shown = (p) => p.values.map((v) => p.paper ? v / 0.068 : v);
+      heat.draw(shown(px), shown(py), (i, j) => {
+        const g = lut.get(`${i},${j}`); if (!g) return null;
+        const s = stat(g); return { value: s.t, text: s.t === null ? `${s.settled}/${s.n}` : s.t.toFixed(1) };
+      }, { xLabel: px.name, yLabel: py.name, title: "median settling to 1 cm" });
+    }
+  }
+
+  let ws = null;
+  function send(m) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(m)); }
+
+  function onUpdate(u) {
+    for (const s of u.samples) {
+      const [, t, x, y, cx, cy, ax, ay] = s;
+      const mm = (v) => v === null ? null : v * 1000, dg = (v) => v === null ? null : v * deg;
+      pos.push(t, [mm(x), mm(y)]);
+      tilt.push(t, [dg(cx), dg(cy), dg(ax), dg(ay)]);
+      plate.push(t, mm(x), mm(y));
+      view.samples++; view.lastT = t;
+    }
+    if (u.samples.length) { pos.draw(); tilt.draw(); plate.draw(); }
+    if (u.state && Object.keys(u.state).length) showState(u.state);
+    for (const e of u.events) {
+      const li = document.createElement("li");
+      li.textContent = `${new Date(e.time_unix * 1000).toLocaleTimeString()} ${e.kind}${e.text ? ": " + e.text : ""}`;
+      $("events").prepend(li);
+    }
+    if (u.sweep_info) sweepInfo = u.sweep_info;
+    if (u.sweep.length || u.sweep_info) { sweepRows.push(...u.sweep); showSweep(); }
+    const stop = $("stop");
+    stop.disabled = !u.can_stop || u.stop_requested || !!u.outcome;
+    if (u.stop_requested && !u.outcome) stop.textContent = "STOPPING...";
+    if (u.outcome) {
+      view.outcome = u.outcome;
+      const o = $("outcome"); o.hidden = false; o.textContent = u.outcome.text; o.className = u.outcome.ok ? "" : "bad";
+      o.dataset.ok = String(u.outcome.ok);
+      stop.textContent = "STOP";
+      const c = $("conn"); c.textContent = "ended"; c.className = "pill ended";
+    }
+    if (u.frame) pendingFrame = u.frame;
+  }
+
+  function connect() {
+    ws = new WebSocket(`ws://${location.host}/ws`);
+    ws.binaryType = "blob";
+    ws.onopen = () => { const c = $("conn"); c.textContent = "live"; c.className = "pill live"; };
+    ws.onmessage = (ev) => {
+      if (typeof ev.data === "string") {
+        const m = JSON.parse(ev.data);
+        if (m.type === "hello") setup(m); else if (m.type === "update") onUpdate(m);
+      } else if (pendingFrame) { const info = pendingFrame; pendingFrame = null; drawFrame(info, ev.data); }
+    };
+    ws.onclose = () => {
+      const c = $("conn");
+      if (view.outcome) { c.textContent = "ended (server closed)"; c.className = "pill ended"; }
+      else { c.textContent = "connection lost"; c.className = "pill lost"; }
+      $("stop").disabled = true;
+    };
+  }
+
+  $("stop").addEventListener("click", () => {
+    const b = $("stop"); b.disabled = true; b.textContent = "STOPPING...";
+    fetch("/stop", { method: "POST", headers: { "X-Urbop-Stop": "1" } })
+      .then((r) => r.json()).then((j) => { view.stopAnswer = j.result; })
+      .catch(() => { view.stopAnswer = "no answer"; });
+  });
+  connect();
+})();
