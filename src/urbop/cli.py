@@ -19,7 +19,7 @@ from typing import Sequence
 from urbop import __version__
 from urbop.errors import UrbopError
 
-COMMANDS = ("sim", "run", "replay", "track", "calibrate", "sweep", "vurc", "init-rig")
+COMMANDS = ("sim", "run", "replay", "track", "calibrate", "sweep", "vurc", "init-rig", "view")
 
 
 class OneLineParser(argparse.ArgumentParser):

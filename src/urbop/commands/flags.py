@@ -154,7 +154,7 @@ def start_view(args: argparse.Namespace, kind: str, meta: dict[str, Any], *, com
         server.feed.allow_stop(_interrupt_main)
     url = server.start()
     import sys
-    sys.stdout.write(f"{command}: live view at {url}" + (" (STOP on the page ends the run as Ctrl-C does)"
+    sys.stdout.write(f"{command}: live view at {url}" + (" (STOP on the page ends it as Ctrl-C does)"
                                                         if can_stop else "") + "\n")
     sys.stdout.flush()
     return server.feed, server

@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-dedupe", action="store_true", help="plain videos: treat every decoded frame as new")
     p.add_argument("--max-frames", metavar="N", type=cli.nonneg_int, help="stop after N frames")
     p.add_argument("--no-plots", action="store_true", help="skip replay.png and compare.png")
+    from urbop.commands.flags import add_view_flags
+    add_view_flags(p, "the replay (paced to the record's or video's own timing, so it can be watched; put --view "
+                      "after RECORD_OR_VIDEO)")
     from urbop.outdir import add_overwrite_flag
     add_overwrite_flag(p)
     # add_controller_flags' overrides also read these (replay has no simulated run to set up).
@@ -126,13 +129,19 @@ def _run_record(args: argparse.Namespace) -> int:
         check_calibrations_fit(cal, hsv, int(size[0]), int(size[1]), "the record's video")
     controller = make_controller(cfg)
     out = _check_out(args)
+    feed, server = _start_view(args, cfg, f"urbop replay of {rec.path.name} ({rec.kind} record)",
+                               (cfg.plate.size_x_m * 1000, cfg.plate.size_y_m * 1000), "mm")
     progress = Progress("urbop replay")
     try:
         result = replay_record(rec, calibration=cal, detector_cfg=detector_cfg, controller=controller,
                                hold_s=cfg.robot.ball_lost_hold_s, calibration_overridden=args.calibration is not None,
-                               max_frames=args.max_frames, progress=progress.update)
+                               max_frames=args.max_frames, progress=progress.update,
+                               on_frame=_ViewPacer(feed, len(rec.frames)) if feed is not None else None)
     finally:
         progress.done()
+        _close_view(feed, server)
+    if feed is not None:
+        result.notes.append("paced to the record's own timing for --view (without --view it runs at full speed)")
     if result.stopped_early.startswith("the video ends"):
         if not args.partial:
             raise RecordError(f"{rec.video_path}: truncated: {result.stopped_early} (--partial replays the "
@@ -212,12 +221,25 @@ def _run_plain(args: argparse.Namespace) -> int:
         if source.info.kind not in ("video", "images"):
             raise SourceError(f"{p}: replay takes a record, a video file or an image folder (got a {source.info.kind})")
         check_calibrations_fit(cal, hsv, source.info.width_px, source.info.height_px, source.info.spec)
+        info = source.info
+        if cal is not None:
+            extent, unit = (cfg.plate.size_x_m * 1000, cfg.plate.size_y_m * 1000), "mm"
+        elif scale is not None:
+            extent, unit = (info.width_px * scale * 1000, info.height_px * scale * 1000), "mm (pixel-derived)"
+        else:
+            extent, unit = (info.width_px, info.height_px), "px (no positions)"
+        feed, server = _start_view(args, cfg, f"urbop replay of {p.name} ({info.kind}, positions "
+                                              f"{'plate' if cal else 'pixel-derived' if scale else 'none'})", extent, unit)
         try:
             result = replay_source(source, detector, calibration=cal, pixel_scale_m_per_px=scale,
                                    controller=controller, hold_s=cfg.robot.ball_lost_hold_s,
-                                   max_frames=args.max_frames, progress=progress.update)
+                                   max_frames=args.max_frames, progress=progress.update,
+                                   on_frame=_ViewPacer(feed, info.frame_count or 0) if feed is not None else None)
         finally:
             progress.done()
+            _close_view(feed, server)
+    if feed is not None:
+        result.notes.append("paced to the video's own timing for --view (without --view it runs at full speed)")
     problems: list[str] = []
     if result.stopped_early.startswith("decoded"):
         if not args.partial:
@@ -235,6 +257,61 @@ def _run_plain(args: argparse.Namespace) -> int:
            pixel_extent_m=((source.info.width_px * scale, source.info.height_px * scale) if scale else None))
     _print(result, summary, out, plots=not args.no_plots)
     return 130 if result.interrupted else 0
+
+
+# -- the live view ------------------------------------------------------------------------------
+def _start_view(args: argparse.Namespace, cfg, title: str, extent: tuple[float, float], unit: str):
+    from urbop.commands.flags import start_view
+
+    return start_view(args, "replay", {"title": title, "plate_mm": list(extent), "positions_unit": unit,
+                                       "setpoint_mm": list(cfg.control.setpoint_mm),
+                                       "max_tilt_deg": cfg.limits.max_tilt_deg, "controller": cfg.control.controller},
+                      command="urbop replay")
+
+
+def _close_view(feed, server) -> None:
+    from urbop.commands.flags import close_view
+
+    if feed is not None and feed.outcome is None:
+        import sys
+        exc = sys.exc_info()[1]
+        if exc is None:
+            stop = " (STOP on the page)" if feed.stop_requested_s is not None else ""
+            feed.finish(f"urbop replay ended{stop}: {feed.frames_published} frames shown; the outputs are being "
+                        f"written", True)
+    close_view(feed, server)
+
+
+class _ViewPacer:
+    """With --view, each replayed frame goes to the page at the record's (or video's) own
+    pace: the replay waits until the frame's time has come on the wall clock, so a person can
+    watch it (without --view it runs at full speed)."""
+
+    def __init__(self, feed, total: int) -> None:
+        self.feed, self.total, self.n = feed, total, 0
+        self.t0_wall: float | None = None
+        self.t0_media = 0.0
+
+    def __call__(self, image, row: dict[str, Any]) -> None:
+        import time
+
+        t = float(row["t_s"])
+        now = time.monotonic()
+        if self.t0_wall is None:
+            self.t0_wall, self.t0_media = now, t
+        wait = self.t0_wall + (t - self.t0_media) - now
+        if wait > 0:
+            time.sleep(min(wait, 1.0))
+        self.n += 1
+        found = bool(row.get("found"))
+        if image is not None:
+            self.feed.frame(image, time.monotonic(), {"found": found, "u_px": row.get("u_px"), "v_px": row.get("v_px"),
+                                                      "r_px": row.get("r_px"), "reason": row.get("det_reason", "")})
+        x, y = row.get("x_m", math.nan), row.get("y_m", math.nan)
+        cmd = (row.get("cmd_tilt_x_rad", math.nan), row.get("cmd_tilt_y_rad", math.nan))
+        self.feed.sample(t, (x, y), cmd, None, str(row.get("sent_mode", "")))
+        self.feed.state({"t_s": t, "mailbox": row.get("sent_mode", ""), "frames": self.n,
+                         "progress": f"{self.n}/{self.total} frames" if self.total else f"{self.n} frames"})
 
 
 # -- outputs ------------------------------------------------------------------------------------

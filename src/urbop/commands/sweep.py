@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local worker processes (default: cores)")
     p.add_argument("--resume", action="store_true", help="continue the stopped sweep in --out")
     p.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: out/sweep-<time>)")
+    from urbop.commands.flags import add_view_flags
+    add_view_flags(p, "the sweep (the results table and the heat map as trials finish)")
     p.set_defaults(func=run)
 
 
@@ -114,11 +116,41 @@ def _execute_many(sweeps, args: argparse.Namespace, label: str, resumes) -> list
     from urbop.experiments.sweep import run_sweeps
     from urbop.progress import Progress
 
+    from urbop.commands.flags import close_view, start_view
+
+    feed, server = start_view(args, "sweep", {"title": label, "controller": sweeps[0][0].cfg.control.controller},
+                              command="urbop sweep")
+    on_rows = None
+    if feed is not None:
+        # The page shows the first sweep (of --preset paper's three: the Kp sweep).
+        plan0 = sweeps[0][0]
+        feed.sweep_setup({"trials": len(plan0.trials), "params": [
+            {"name": p.name, "key": p.key, "values": list(p.values_si), "shown": [p.shown(v) for v in p.values_si],
+             "unit": p.unit_label} for p in plan0.params]})
+        if resumes[0] and (sweeps[0][1] / "results.csv").exists():
+            from urbop.experiments.sweep import read_results
+            feed.sweep_rows(read_results(sweeps[0][1] / "results.csv"))   # the rows of the run resumed
+
+        def on_rows(k: int, rows: list[dict]) -> None:
+            if k == 0:
+                feed.sweep_rows(rows)
+
     progress = Progress(label)
     t0 = time.perf_counter()
-    statuses = run_sweeps(sweeps, engine=args.engine, address=args.address, jobs=args.jobs, resume=resumes,
-                          progress=lambda done, total: progress.update(done / max(1, total)))
-    progress.done()
+    try:
+        statuses = run_sweeps(sweeps, engine=args.engine, address=args.address, jobs=args.jobs, resume=resumes,
+                              progress=lambda done, total: (progress.update(done / max(1, total)),
+                                                            feed.state({"progress": f"{done}/{total} trials"})
+                                                            if feed is not None else None),
+                              on_rows=on_rows)
+        if feed is not None:
+            st = statuses[0]
+            feed.finish(f"urbop sweep: {sum(s['done'] for s in statuses)}/{sum(s['total'] for s in statuses)} trials "
+                        + ("(interrupted: --resume continues it)" if st["interrupted"] else "(complete)")
+                        + f"; results in {sweeps[0][1]}", not st["interrupted"])
+    finally:
+        progress.done()
+        close_view(feed, server)
     for st in statuses:
         st["wall_s"] = time.perf_counter() - t0
     return statuses

@@ -344,12 +344,14 @@ def _prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
 
 def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local", address: str | None = None,
                jobs: int | None = None, resume: Sequence[bool] | bool = False,
-               progress: Callable[[int, int], None] | None = None) -> list[dict]:
+               progress: Callable[[int, int], None] | None = None,
+               on_rows: Callable[[int, list[dict]], None] | None = None) -> list[dict]:
     """Run several sweeps (plan, output folder) together: trials of all of them that share a
     batch key are stepped in the same batches. Per sweep, the trials not yet in
     ``results.csv`` run; rows are appended chunk by chunk (traces first, to ``traces/``), so a
     row on disk is a finished trial. Ctrl-C stops the engine: what finished is on disk, and
-    ``--resume`` runs the rest. Returns one status dict per sweep."""
+    ``--resume`` runs the rest. ``on_rows(k, rows)`` sees the result rows of sweep ``k`` once
+    they are on disk (the live view). Returns one status dict per sweep."""
     from urbop.experiments.engines import make_engine
 
     resumes = [resume] * len(sweeps) if isinstance(resume, bool) else list(resume)
@@ -376,12 +378,14 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
                 np.savez_compressed(out / "traces" / f"trials-{first:06d}.npz", index=np.array([i for i, _, _ in mine]),
                                     **{f"t{i}": tr for i, _, tr in mine})
                 buf = io.StringIO()
-                csv.writer(buf).writerows([[_cell(result_row(plan, by_index[k][i], m).get(c)) for c in cols[k]]
-                                           for i, m, _ in mine])
+                rows = [result_row(plan, by_index[k][i], m) for i, m, _ in mine]
+                csv.writer(buf).writerows([[_cell(r.get(c)) for c in cols[k]] for r in rows])
                 files[k].write(buf.getvalue())   # one write: an interrupt lands before or after it
                 files[k].flush()
                 os.fsync(files[k].fileno())
                 n_done += len(mine)
+                if on_rows is not None:
+                    on_rows(k, rows)
             if progress:
                 progress(n_done, total)
     except KeyboardInterrupt:

@@ -94,9 +94,11 @@ def _plate_xy(cal: Any, found: bool, u: float, v: float) -> tuple[float, float] 
 
 def replay_record(rec: Record, *, calibration: Any, detector_cfg: Any | None, controller: BallController,
                   hold_s: float, calibration_overridden: bool = False, max_frames: int | None = None,
-                  progress: Callable[[float], None] | None = None) -> ReplayResult:
+                  progress: Callable[[float], None] | None = None,
+                  on_frame: Callable[[Any, dict[str, Any]], None] | None = None) -> ReplayResult:
     """Replay ``rec`` (see the module doc). ``detector_cfg`` None replays the recorded
-    detections (no pixels: a record without video). Ctrl-C stops cleanly (``interrupted``)."""
+    detections (no pixels: a record without video). Ctrl-C stops cleanly (``interrupted``).
+    ``on_frame(image, row)`` sees each replayed frame (image None without pixels)."""
     from urbop.vision.detector import BallDetector
     from urbop.vision.sources import VideoFileSource
 
@@ -149,6 +151,8 @@ def replay_record(rec: Record, *, calibration: Any, detector_cfg: Any | None, co
             else:
                 res.from_record += 1
             res.rows.append(row)
+            if on_frame is not None:
+                on_frame(image, row)
             if progress is not None:
                 progress((k + 1) / n)
     except KeyboardInterrupt:
@@ -199,7 +203,8 @@ def _out_cols(out: ControlOutput) -> dict[str, float]:
 
 def replay_source(source: Any, detector: Any, *, calibration: Any | None, pixel_scale_m_per_px: float | None,
                   controller: BallController | None, hold_s: float, max_frames: int | None = None,
-                  progress: Callable[[float], None] | None = None) -> ReplayResult:
+                  progress: Callable[[float], None] | None = None,
+                  on_frame: Callable[[Any, dict[str, Any]], None] | None = None) -> ReplayResult:
     """Replay a plain video or image folder. The controller (if any) sees each distinct
     picture once, at its capture time, with no arm state (a level plate, no streamer timing);
     repeats of a picture keep the last command. Positions: plate metres with ``calibration``;
@@ -247,7 +252,8 @@ def replay_source(source: Any, detector: Any, *, calibration: Any | None, pixel_
             out_row.update({"sent_mode": mode, "sent_tilt_x_rad": sent[0], "sent_tilt_y_rad": sent[1]})
         res.rows.append(out_row)
 
-    summary = track_source(source, detector, calibration, on_row=on_row, progress=progress, max_frames=max_frames)
+    summary = track_source(source, detector, calibration, on_row=on_row, progress=progress, max_frames=max_frames,
+                           on_frame=(lambda fr, det, row: on_frame(fr.image, res.rows[-1])) if on_frame else None)
     res.interrupted = summary.interrupted
     res.wall_s = time.perf_counter() - wall0
     res.recomputed = summary.frames

@@ -36,14 +36,14 @@ STATIC_FILES = {"index.html": "text/html", "app.js": "application/javascript",
                 "plot.js": "application/javascript", "style.css": "text/css"}
 
 
-def check_view_host(host: str) -> str:
+def check_view_host(host: str, flag: str = "--view-host") -> str:
     """``--view-host``: a loopback address only (127.0.0.0/8 or ::1); anything else refused."""
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
         addr = None
     if addr is None or not addr.is_loopback:
-        raise ConfigError(f"--view-host must be a loopback address (127.x.y.z or ::1): the view serves this "
+        raise ConfigError(f"{flag} must be a loopback address (127.x.y.z or ::1): the view serves this "
                           f"machine only; got {host!r}")
     return host
 
@@ -71,7 +71,7 @@ class ViewServer:
 
     def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0) -> None:
         self.feed = feed
-        self.host = check_view_host(host)
+        self.host = host
         self.port = port
         self.url = ""
         self._thread: threading.Thread | None = None

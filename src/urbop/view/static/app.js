@@ -22,7 +22,11 @@
     plate = new UPlot.PlatePlot($("plate"), meta.plate_mm || [200, 130], meta.setpoint_mm || [0, 0]);
     if (meta.positions_unit) plate.unit = meta.positions_unit;
     heat = new UPlot.HeatMap($("heat"));
-    if (hello.kind === "sweep") { $("sweep-box").hidden = false; $("camera-box").hidden = true; }
+    if (hello.kind === "record") $("stop").hidden = true;
+    if (hello.kind === "sweep") {
+      $("sweep-box").hidden = false; $("camera-box").hidden = true;
+      for (const el of document.querySelectorAll(".run-only")) el.hidden = true;
+    }
   }
 
   function drawFrame(info, blob) {
@@ -81,10 +85,12 @@
       return { n: g.rows.length, settled: settled.length, t: median(times),
                fell: g.rows.filter((r) => r.fell_off === 1 || r.fell_off === "1" || r.fell_off === true).length };
     };
+    const shownOf = (p, v) => { const i = (p.values || []).indexOf(v); return i >= 0 && p.shown ? p.shown[i] : v; };
     const head = params.map((p) => `<th>${p.name}${p.unit ? " (" + p.unit + ")" : ""}</th>`).join("");
-    const body = [...groups.values()].map((g) => {
+    const sorted = [...groups.values()].sort((a, b) => { for (let i = 0; i < a.vals.length; i++) if (a.vals[i] !== b.vals[i]) return a.vals[i] - b.vals[i]; return 0; });
+    const body = sorted.map((g) => {
       const s = stat(g);
-      return `<tr>${g.vals.map((v, i) => `<td>${UPlot.fmt(params[i].paper ? v / 0.068 : v)}</td>`).join("")}<td>${s.settled}/${s.n}</td><td>${s.fell}</td><td>${s.t === null ? "-" : s.t.toFixed(2)}</td></tr>`;
+      return `<tr>${g.vals.map((v, i) => `<td>${UPlot.fmt(shownOf(params[i], v))}</td>`).join("")}<td>${s.settled}/${s.n}</td><td>${s.fell}</td><td>${s.t === null ? "-" : s.t.toFixed(2)}</td></tr>`;
     }).join("");
     $("sweep-table").innerHTML = `<tr>${head}<th>settled</th><th>fell off</th><th>settle 1 cm (median, s)</th></tr>${body}`;
     const multi = params.filter((p) => (p.values || []).length >= 2);
@@ -96,8 +102,7 @@
         if (i < 0 || j < 0) continue;
         const k = `${i},${j}`; if (!lut.has(k)) lut.set(k, { rows: [] }); lut.get(k).rows.push(...g.rows);
       }
-      const shown = (p) => p.values.map((v) => p.paper ? v / 0.068 : v);
-      heat.draw(shown(px), shown(py), (i, j) => {
+      heat.draw(px.shown || px.values, py.shown || py.values, (i, j) => {
         const g = lut.get(`${i},${j}`); if (!g) return null;
         const s = stat(g); return { value: s.t, text: s.t === null ? `${s.settled}/${s.n}` : s.t.toFixed(1) };
       }, { xLabel: px.name, yLabel: py.name, title: "median settling to 1 cm" });
