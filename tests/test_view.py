@@ -1,0 +1,258 @@
+"""The live view (``--view``, ``urbop view``): the feed drops and never queues, the server binds
+loopback only and refuses what it must in one line, STOP is its only acting request, and, in a
+real headless Chromium, a page on ``urbop run --sim --view 0`` shows frames and a moving plot
+and its STOP button ends the run with the arm stopped and summary.json written."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SRC, in_ci
+from urbop.errors import ConfigError
+from urbop.view.feed import SAMPLES_KEPT, ViewFeed
+
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+# -- the feed ---------------------------------------------------------------------------------
+def test_the_feed_keeps_only_the_latest_frame_and_a_bounded_ring_of_samples():
+    feed = ViewFeed("run")
+    images = [np.full((4, 4, 3), k, np.uint8) for k in range(5)]
+    for k, im in enumerate(images):
+        feed.frame(im, 10.0 + k, {"found": True, "u_px": 1.0})
+    seq, image, capture_s, overlay = feed.latest_frame()
+    assert seq == 5 and image is images[-1] and capture_s == 14.0 and overlay["found"] is True   # a reference, no copy
+    for k in range(SAMPLES_KEPT + 10):
+        feed.sample(k / 30, (0.01 * k, float("nan")), (0.1, 0.2), None, "track")
+    u = feed.update_since(0, 0, 0)
+    assert len(u["samples"]) == SAMPLES_KEPT                  # the oldest fell off
+    assert u["samples"][-1][0] == SAMPLES_KEPT + 10
+    assert u["samples"][-1][3] is None and u["samples"][-1][6] is None    # NaN -> null (JSON-safe)
+    json.dumps(u, allow_nan=False)
+    again = feed.update_since(u["samples"][-1][0], 0, 0)
+    assert again["samples"] == []
+
+
+def test_stop_acts_once_and_not_after_the_end():
+    feed = ViewFeed("run")
+    assert feed.request_stop() == "nothing to stop"
+    presses = []
+    feed.allow_stop(lambda: presses.append(1))
+    assert feed.request_stop() == "stopping"
+    assert feed.request_stop() == "already stopping"         # a second press never skips the levelling
+    assert presses == [1]
+    feed.finish("stopped", True)
+    assert feed.request_stop() == "ended"
+
+
+# -- the server (no browser) ------------------------------------------------------------------
+def _get(url: str, method: str = "GET", headers: dict | None = None) -> tuple[int, bytes]:
+    req = urllib.request.Request(url, method=method, headers=headers or {}, data=b"" if method == "POST" else None)
+    try:
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def test_the_server_serves_the_page_from_the_package_and_only_stop_acts():
+    pytest.importorskip("aiohttp")
+    from urbop.view.server import ViewServer
+
+    feed = ViewFeed("run", {"title": "t"})
+    pressed = threading.Event()
+    feed.allow_stop(pressed.set)
+    server = ViewServer(feed, "127.0.0.1", 0)
+    url = server.start()
+    try:
+        assert re.fullmatch(r"http://127\.0\.0\.1:\d+/", url) and server.port != 0
+        status, body = _get(url)
+        assert status == 200 and b"/static/app.js" in body and b"/static/plot.js" in body
+        for name in ("app.js", "plot.js", "style.css"):
+            status, body = _get(url + "static/" + name)
+            assert status == 200 and len(body) > 500, name
+        assert b"http" not in _get(url + "static/plot.js")[1]      # no CDN, nothing fetched
+        assert _get(url + "static/../feed.py")[0] == 404
+        # Nothing but /stop takes a POST; /stop without the page's header is refused.
+        assert _get(url, "POST")[0] == 405
+        assert _get(url + "stats.json", "POST")[0] == 405
+        assert _get(url + "stop", "POST")[0] == 403 and not pressed.is_set()
+        status, body = _get(url + "stop", "POST", {"X-Urbop-Stop": "1"})
+        assert status == 200 and json.loads(body)["result"] == "stopping" and pressed.is_set()
+        assert json.loads(_get(url + "stop", "POST", {"X-Urbop-Stop": "1"})[1])["result"] == "already stopping"
+        assert json.loads(_get(url + "stats.json")[1])["frames_sent"] == 0
+    finally:
+        server.close(linger_s=0)
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", server.port), timeout=1).close()
+
+
+def test_a_frame_reaches_a_websocket_client_downscaled_and_only_after_the_previous_was_drawn():
+    aiohttp = pytest.importorskip("aiohttp")
+    import asyncio
+
+    import cv2
+
+    from urbop.view.server import ViewServer
+
+    feed = ViewFeed("run")
+    server = ViewServer(feed, "127.0.0.1", 0)
+    url = server.start()
+    feed.frame(np.zeros((1080, 1920, 3), np.uint8), time.monotonic(), {"found": False, "reason": "no blob"})
+
+    async def client() -> tuple[dict, bytes, int]:
+        async with aiohttp.ClientSession() as s, s.ws_connect(url + "ws") as ws:
+            hello = json.loads((await ws.receive()).data)
+            assert hello["type"] == "hello"
+            header = None
+            while header is None:
+                m = json.loads((await ws.receive()).data)
+                header = m.get("frame")
+            jpeg = (await ws.receive()).data
+            # Not acknowledged: a newer frame is not sent (for a while), only updates.
+            feed.frame(np.zeros((1080, 1920, 3), np.uint8), time.monotonic(), {})
+            more = 0
+            for _ in range(6):
+                m = await ws.receive()
+                assert m.type == aiohttp.WSMsgType.TEXT and "frame" not in json.loads(m.data)
+                more += 1
+            await ws.send_str(json.dumps({"type": "drawn", "seq": header["seq"]}))
+            while True:
+                m = await ws.receive()
+                if m.type == aiohttp.WSMsgType.TEXT and "frame" in json.loads(m.data):
+                    return header, jpeg, more
+
+    try:
+        header, jpeg, more = asyncio.run(asyncio.wait_for(client(), 20))
+    finally:
+        server.close(linger_s=0)
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (360, 640, 3)
+    assert header["width_px"] == 1920 and header["overlay"] == {"found": False, "reason": "no blob"}
+    assert server.stats()["page_latency_ms"]["n"] == 1
+
+
+# -- the command line -------------------------------------------------------------------------
+@pytest.mark.parametrize("args, needle", [
+    (["run", "--sim", "--view", "0", "--view-host", "10.1.2.3"], "--view-host must be a loopback address"),
+    (["run", "--sim", "--view", "0", "--view-host", "localhost"], "--view-host must be a loopback address"),
+    (["run", "--sim", "--view-host", "127.0.0.1"], "--view-host sets where --view serves"),
+    (["run", "--sim", "--view", "70000"], "expected a port number 0-65535"),
+    (["view", "recordings/sim-320x180", "--host", "0.0.0.0"], "--host must be a loopback address"),
+])
+def test_view_flags_that_are_wrong_are_one_line_and_exit_2(cli, tmp_path, args, needle):
+    r = cli(*args, "--out", str(tmp_path / "out"), cwd=ROOT) if args[0] == "run" else cli(*args, cwd=ROOT)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert "virtual UR3e" not in r.stdout
+
+
+def test_a_port_in_use_is_refused_before_any_robot_work(cli, tmp_path):
+    pytest.importorskip("aiohttp")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        t0 = time.monotonic()
+        r = cli("run", "--sim", "--view", str(port), "--out", str(tmp_path / "out"), timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert f"port {port} on 127.0.0.1 is already in use" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "virtual UR3e controller" not in r.stdout       # nothing was started
+    assert not (tmp_path / "out" / "summary.json").exists()
+    assert time.monotonic() - t0 < 30
+
+
+# -- a real browser -------------------------------------------------------------------------
+def _chromium_or_skip() -> str:
+    if CHROMIUM is None:
+        installable = shutil.which("apt-get") is not None and os.geteuid() == 0
+        if in_ci() and installable:
+            pytest.fail("CI=true and apt-get is usable, but chromium is not installed (.ci/run installs it: "
+                        "apt-get install -y chromium) for the live view's browser test")
+        pytest.skip("LIVE VIEW BROWSER TEST NOT RUN: chromium is not installed (apt-get install chromium; "
+                    "the Python playwright package drives it by its path, never 'playwright install')")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        if in_ci():
+            pytest.fail("CI=true but the playwright package is missing (it is in the test extra)")
+        pytest.skip("LIVE VIEW BROWSER TEST NOT RUN: the playwright package is missing (pip install -e '.[test]')")
+    pytest.importorskip("aiohttp")
+    return CHROMIUM
+
+
+@pytest.mark.slow
+def test_a_page_in_chromium_shows_the_run_and_its_stop_button_stops_the_arm(tmp_path):
+    chromium = _chromium_or_skip()
+    from playwright.sync_api import sync_playwright
+
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    p = subprocess.Popen([sys.executable, "-m", "urbop", "run", "--sim", "--view", "0", "--duration", "120",
+                          "--quiet", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env, start_new_session=True)
+    try:
+        url = None
+        t_end = time.monotonic() + 60
+        while url is None and time.monotonic() < t_end:
+            line = p.stdout.readline()
+            if not line:
+                break
+            m = re.search(r"live view at (http://127\.0\.0\.1:\d+/)", line)
+            url = m.group(1) if m else None
+        assert url, f"no URL printed: {p.stderr.read() if p.poll() is not None else ''}"
+        with sync_playwright() as pw:
+            ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(dir=tmp_path), executable_path=chromium,
+                                                        args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = ctx.new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(url)
+                # The run starts after the page is served (virtual controller, pre-flight): wait
+                # for the first frame, then frames and a moving plot must come within 5 s.
+                page.wait_for_function("window.urbopView && window.urbopView.framesShown >= 1", timeout=90_000)
+                t0 = page.evaluate("window.urbopView.lastT")
+                n0 = page.evaluate("window.urbopView.framesShown")
+                page.wait_for_function(f"window.urbopView.framesShown >= {n0 + 5} && "
+                                       f"window.urbopView.lastT > {t0 if t0 is not None else -1} + 1.0", timeout=5_000)
+                assert page.locator("#det").inner_text().startswith(("found", "not found"))
+                assert not page.locator("#stop").is_disabled()
+                page.click("#stop")
+                page.wait_for_function("window.urbopView.outcome !== null", timeout=30_000)
+                outcome = page.evaluate("window.urbopView.outcome")
+                shown = page.locator("#outcome").inner_text()
+                assert errors == [], errors
+            finally:
+                ctx.close()
+        rc = p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert rc == 130, p.stderr.read()                            # as after Ctrl-C
+    assert "STOP on the view page" in outcome["text"] and "the arm is stopped" in outcome["text"]
+    assert outcome["ok"] is True and outcome["arm_stopped"] is True and shown == outcome["text"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reason"] == "interrupted" and summary["view"]["stopped_from_page"] is True
+    assert summary["streamer"]["arm_stopped"] is True and summary["streamer"]["levelled"] is True
+    events = [json.loads(line)["event"] for line in (out / "events.jsonl").read_text().splitlines()]
+    assert events[-3:] == ["interrupted", "levelling", "stopped"]
