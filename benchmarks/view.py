@@ -1,0 +1,127 @@
+"""What the live view costs the loop, and how late its pictures are, on `urbop run --sim`.
+
+In one run of this script, alternating (so that the machine's load falls on both alike):
+  * without --view;
+  * with --view and a page open in headless Chromium (Debian's chromium, driven by playwright);
+and per condition the median over runs of each run's
+  * frame-to-command p99 (frame available -> tilt in the mailbox, summary.json processing_ms),
+  * streamer lateness p99 (tick deadline -> command handed to ur_rtde),
+side by side with the ratio (target: within 10 %), and, with the page, the page latency:
+capture of a frame -> the page's "drawn" reply for it (an upper bound on capture -> shown by one
+loopback message; /stats.json of the view), median and p99, and the frames the page drew.
+
+    python benchmarks/view.py [--runs 3] [--duration 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
+    out = workdir / tag
+    cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
+    if page is not None:
+        cmd += ["--view", "0"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    stats: dict = {}
+    if page is not None:
+        url = None
+        for line in p.stdout:
+            m = re.search(r"live view at (http://\S+/)", line)
+            if m:
+                url = m.group(1)
+                break
+        if url is None:
+            raise SystemExit(f"no view URL: {p.stderr.read()}")
+        page.goto(url)
+        shown0 = 0
+
+        def poll() -> None:
+            while p.poll() is None:
+                try:
+                    with urllib.request.urlopen(url + "stats.json", timeout=1) as r:
+                        stats.update(json.loads(r.read()))
+                except OSError:
+                    pass
+                time.sleep(0.5)
+
+        th = threading.Thread(target=poll, daemon=True)
+        th.start()
+    _, err = p.communicate(timeout=duration + 120)
+    if page is not None:
+        th.join(2)
+        stats["page_frames_drawn"] = page.evaluate("window.urbopView ? window.urbopView.framesShown : 0") - shown0
+        page.goto("about:blank")
+    if p.returncode != 0:
+        raise SystemExit(f"run failed ({p.returncode}): {err}")
+    s = json.loads((out / "summary.json").read_text())
+    return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
+            "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
+            "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3, help="runs per condition (default 3)")
+    ap.add_argument("--duration", type=float, default=8.0, help="seconds per run (default 8)")
+    a = ap.parse_args()
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        raise SystemExit("benchmarks/view.py needs Debian's chromium (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    res: dict[str, list[dict]] = {"without a page": [], "with a page open": []}
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(dir=tmp), executable_path=chromium,
+                                                    args=CHROMIUM_ARGS, headless=True,
+                                                    viewport={"width": 1400, "height": 1000})
+        page = ctx.new_page()
+        for k in range(a.runs):
+            for name, pg in (("without a page", None), ("with a page open", page)):
+                r = one_run(a.duration, Path(tmp), f"{'p' if pg else 'n'}{k}", pg)
+                res[name].append(r)
+                v = r["view"]
+                lat = (v.get("page_latency_ms") or {})
+                print(f"  run {k + 1} {name:17s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
+                      f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}"
+                      + (f"; page drew {v.get('page_frames_drawn')} frames of {v.get('frames_published')}, latency "
+                         f"median {lat.get('median') or float('nan'):.0f} ms p99 {lat.get('p99') or float('nan'):.0f} ms"
+                         if pg else ""), flush=True)
+        ctx.close()
+    med = {name: {k: statistics.median(r[k] for r in rs) for k in ("frame_to_command_p99_ms", "lateness_p99_ms")}
+           for name, rs in res.items()}
+    base, view = med["without a page"], med["with a page open"]
+    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition (medians of the per-run p99s):")
+    print(f"  {'':28s} {'without a page':>15s} {'with a page open':>17s}   ratio  (target <= 1.10)")
+    for key, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
+                       ("lateness_p99_ms", "streamer lateness p99 (ms)")):
+        print(f"  {label:28s} {base[key]:15.2f} {view[key]:17.2f}   {view[key] / base[key]:5.2f}")
+    lats = [r["view"].get("page_latency_ms", {}).get("median") for r in res["with a page open"]]
+    lats = [x for x in lats if x is not None]
+    drawn = [r["view"].get("page_frames_drawn", 0) / a.duration for r in res["with a page open"]]
+    if lats:
+        print(f"  page latency, capture -> drawn on the page: median {statistics.median(lats):.0f} ms "
+              f"(per run {', '.join(f'{x:.0f}' for x in lats)}; target <= 150 ms); page drew "
+              f"{statistics.median(drawn):.1f} frames/s")
+
+
+if __name__ == "__main__":
+    main()
