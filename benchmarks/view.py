@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import re
 import shutil
 import statistics
@@ -34,12 +35,44 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
+def _tree_cpu_s(root: int, exclude: int | None = None) -> float:
+    """CPU seconds (user + system) of the live descendants of ``root`` (not of ``exclude``):
+    the browser and playwright's driver, here."""
+    ppid: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            fields = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        ppid[int(d)] = int(fields[1])
+        cpu[int(d)] = (int(fields[11]) + int(fields[12])) / tick
+    total = 0.0
+    for pid in cpu:
+        q, inside = pid, False
+        while q in ppid and q > 1:
+            if q == exclude:
+                inside = False
+                break
+            if ppid[q] == root:
+                inside = True
+                break
+            q = ppid[q]
+        if inside and pid != exclude:
+            total += cpu[pid]
+    return total
+
+
 def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
     out = workdir / tag
     cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
     if page is not None:
         cmd += ["--view", "0"]
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     stats: dict = {}
     if page is not None:
@@ -65,7 +98,10 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
 
         th = threading.Thread(target=poll, daemon=True)
         th.start()
+    browser0 = _tree_cpu_s(os.getpid(), exclude=p.pid)
     _, err = p.communicate(timeout=duration + 120)
+    browser_s = _tree_cpu_s(os.getpid()) - browser0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if page is not None:
         th.join(2)
         stats["page_frames_drawn"] = page.evaluate("window.urbopView ? window.urbopView.framesShown : 0") - shown0
@@ -75,7 +111,12 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
     s = json.loads((out / "summary.json").read_text())
     return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
             "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
-            "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats}
+            "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats,
+            # CPU of urbop with its virtual controller and ur_rtde worker, and of the browser, per
+            # second of the run (cores busy).
+            "urbop_cores": (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / s["duration_s"],
+            "browser_cores": browser_s / s["duration_s"] if page is not None else 0.0,
+            "load": os.getloadavg()[0]}
 
 
 def main() -> None:
@@ -101,7 +142,9 @@ def main() -> None:
                 v = r["view"]
                 lat = (v.get("page_latency_ms") or {})
                 print(f"  run {k + 1} {name:17s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
-                      f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}"
+                      f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}, urbop "
+                      f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores" if pg else "")
+                      + f", load {r['load']:.1f}"
                       + (f"; page drew {v.get('page_frames_drawn')} frames of {v.get('frames_published')}, latency "
                          f"median {lat.get('median') or float('nan'):.0f} ms p99 {lat.get('p99') or float('nan'):.0f} ms"
                          if pg else ""), flush=True)
@@ -114,6 +157,10 @@ def main() -> None:
     for key, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
                        ("lateness_p99_ms", "streamer lateness p99 (ms)")):
         print(f"  {label:28s} {base[key]:15.2f} {view[key]:17.2f}   {view[key] / base[key]:5.2f}")
+    cores = {name: statistics.median(r["urbop_cores"] for r in rs) for name, rs in res.items()}
+    print(f"  {'urbop CPU (cores, incl. vurc)':28s} {cores['without a page']:15.2f} {cores['with a page open']:17.2f}   "
+          f"{cores['with a page open'] / cores['without a page']:5.2f}   (the browser: "
+          f"{statistics.median(r['browser_cores'] for r in res['with a page open']):.2f} cores more)")
     lats = [r["view"].get("page_latency_ms", {}).get("median") for r in res["with a page open"]]
     lats = [x for x in lats if x is not None]
     drawn = [r["view"].get("page_frames_drawn", 0) / a.duration for r in res["with a page open"]]

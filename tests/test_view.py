@@ -256,3 +256,76 @@ def test_a_page_in_chromium_shows_the_run_and_its_stop_button_stops_the_arm(tmp_
     assert summary["streamer"]["arm_stopped"] is True and summary["streamer"]["levelled"] is True
     events = [json.loads(line)["event"] for line in (out / "events.jsonl").read_text().splitlines()]
     assert events[-3:] == ["interrupted", "levelling", "stopped"]
+
+
+# -- replay, sweep and a finished record feed the page too ---------------------------------------
+def _watch(args: list[str], timeout_s: float = 120.0) -> tuple[subprocess.CompletedProcess, dict]:
+    """Run ``urbop ARGS``, connect a WebSocket client to the printed URL as soon as it appears,
+    acknowledge every frame, and collect what the page would get until the outcome comes."""
+    aiohttp = pytest.importorskip("aiohttp")
+    import asyncio
+
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    p = subprocess.Popen([sys.executable, "-m", "urbop", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env, cwd=ROOT)
+    seen = {"frames": 0, "samples": 0, "sweep": 0, "outcome": None, "hello": None}
+    try:
+        url = None
+        for line in p.stdout:
+            m = re.search(r"(http://127\.0\.0\.1:\d+/)", line)
+            if m:
+                url = m.group(1)
+                break
+        assert url, p.stderr.read()
+
+        async def client() -> None:
+            async with aiohttp.ClientSession() as s, s.ws_connect(url + "ws") as ws:
+                seen["hello"] = json.loads((await ws.receive()).data)
+                header = None
+                async for msg in ws:
+                    if msg.type == aiohttp.WSMsgType.BINARY:
+                        seen["frames"] += 1
+                        await ws.send_str(json.dumps({"type": "drawn", "seq": header["seq"]}))
+                        continue
+                    u = json.loads(msg.data)
+                    header = u.get("frame", header)
+                    seen["samples"] += len(u["samples"])
+                    seen["sweep"] += len(u["sweep"])
+                    if u["outcome"] is not None:
+                        seen["outcome"] = u["outcome"]
+                        return
+
+        asyncio.run(asyncio.wait_for(client(), timeout_s))
+        stdout, stderr = p.communicate(timeout=timeout_s)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr), seen
+
+
+@pytest.mark.slow
+def test_replay_with_view_is_paced_and_shows_frames(tmp_path):
+    r, seen = _watch(["replay", "recordings/sim-320x180", "--view", "0", "--out", str(tmp_path / "out")])
+    assert r.returncode == 0, r.stderr
+    assert seen["hello"]["kind"] == "replay" and seen["frames"] >= 10 and seen["samples"] >= 100
+    assert "urbop replay ended" in seen["outcome"]["text"]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["wall_s"] >= 3.0          # 120 frames of a 4 s record, paced (full speed: ~0.2 s)
+    assert any("paced" in n for n in summary["record_notes"])
+
+
+@pytest.mark.slow
+def test_sweep_with_view_sends_every_result_row(tmp_path):
+    r, seen = _watch(["sweep", "--set", "kp=0.5:3:8", "--set", "kd=0.5:3:8", "--controller", "pid",
+                      "--starts", "corners", "--view", "--out", str(tmp_path / "sw")], timeout_s=300)
+    assert r.returncode == 0, r.stderr
+    assert seen["hello"]["kind"] == "sweep" and seen["sweep"] == 256
+    assert seen["outcome"]["text"].startswith("urbop sweep: 256/256 trials (complete)")
+
+
+def test_urbop_view_plays_a_finished_record_once(tmp_path):
+    r, seen = _watch(["view", "recordings/sim-320x180", "--once", "--speed", "4"])
+    assert r.returncode == 0, r.stderr
+    assert seen["hello"]["kind"] == "record" and seen["frames"] >= 5 and seen["samples"] == 120
+    assert seen["outcome"]["text"] == "record played: complete (duration); settled to 1 cm at 2.17 s"

@@ -109,6 +109,12 @@
     }
   }
 
+  // The plots are redrawn at most CHART_HZ times a second (the browser's drawing is the view's
+  // largest CPU cost on the machine that also runs the loop).
+  const CHART_HZ = 8;
+  let chartsDirty = false;
+  setInterval(() => { if (chartsDirty && pos) { chartsDirty = false; pos.draw(); tilt.draw(); plate.draw(); } }, 1000 / CHART_HZ);
+
   let ws = null;
   function send(m) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(m)); }
 
@@ -121,7 +127,7 @@
       plate.push(t, mm(x), mm(y));
       view.samples++; view.lastT = t;
     }
-    if (u.samples.length) { pos.draw(); tilt.draw(); plate.draw(); }
+    if (u.samples.length) chartsDirty = true;
     if (u.state && Object.keys(u.state).length) showState(u.state);
     for (const e of u.events) {
       const li = document.createElement("li");
