@@ -24,7 +24,6 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, SRC, in_ci
-from urbop.errors import ConfigError
 from urbop.view.feed import SAMPLES_KEPT, ViewFeed
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)

@@ -55,6 +55,12 @@ class ViewFeed:
         # The STOP button: what a press does (set by the command that can stop), and whether it came.
         self._stop_action: Callable[[], None] | None = None
         self.stop_requested_s: float | None = None
+        # Told of each new frame (the server: a non-blocking wake-up of its event loop).
+        self._listener: Callable[[], None] | None = None
+
+    def listen(self, listener: Callable[[], None] | None) -> None:
+        """``listener()`` is called, without the lock, after each new frame; it must not block."""
+        self._listener = listener
 
     # -- writers (the loops) -------------------------------------------------------------------
     def frame(self, image: Any, capture_s: float, overlay: Mapping[str, Any] | None = None) -> None:
@@ -65,6 +71,8 @@ class ViewFeed:
             self._frame_seq += 1
             self._frame = (self._frame_seq, image, capture_s, dict(overlay or {}))
             self.frames_published += 1
+        if self._listener is not None:
+            self._listener()
 
     def sample(self, t_s: float, xy_m: tuple[float, float] | None, cmd_tilt_rad: tuple[float, float],
                arm_tilt_rad: tuple[float, float] | None, mode: str = "") -> None:

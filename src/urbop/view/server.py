@@ -79,6 +79,8 @@ class ViewServer:
         self._runner: Any = None
         self._stopping: asyncio.Event | None = None
         self._clients: set[Any] = set()
+        self._outcome_sent: set[int] = set()      # id() of the pages that have the outcome
+        self._wakers: set[asyncio.Event] = set()  # one per page: a new frame, or its "drawn"
         self._jpeg_cache: tuple[int, bytes, dict[str, Any]] | None = None
         # Figures for /stats.json and the benchmark.
         self.frames_sent = 0
@@ -147,6 +149,19 @@ class ViewServer:
         except OSError:
             await self._runner.cleanup()
             raise
+        loop = asyncio.get_running_loop()
+
+        def wake_all() -> None:
+            for w in self._wakers:
+                w.set()
+
+        def on_frame() -> None:                       # in the loop's thread: never blocks
+            try:
+                loop.call_soon_threadsafe(wake_all)
+            except RuntimeError:                      # the server's loop is closed
+                pass
+
+        self.feed.listen(on_frame)
         sock = site._server.sockets[0]                 # the real port when 0 was asked
         self.port = sock.getsockname()[1]
         host = f"[{self.host}]" if ":" in self.host else self.host
@@ -158,7 +173,7 @@ class ViewServer:
             return
         t_end = time.monotonic() + linger_s
         while self._clients and time.monotonic() < t_end:
-            if all(getattr(ws, "_urbop_outcome_sent", False) for ws in list(self._clients)):
+            if all(id(ws) in self._outcome_sent for ws in list(self._clients)):
                 break
             time.sleep(0.05)
         loop = self._loop
@@ -212,6 +227,8 @@ class ViewServer:
         self._clients.add(ws)
         self.pages_seen += 1
         client = {"acked": True, "sent_seq": 0, "sent_at": 0.0, "capture": {}}
+        wake = asyncio.Event()
+        self._wakers.add(wake)
 
         async def reader() -> None:
             async for msg in ws:
@@ -228,6 +245,7 @@ class ViewServer:
                         self.page_latency_s.append(time.monotonic() - cap)
                     if seq == client["sent_seq"]:
                         client["acked"] = True
+                        wake.set()
 
         read_task = asyncio.ensure_future(reader())
         counters = [0, 0, 0]
@@ -236,20 +254,33 @@ class ViewServer:
                                          allow_nan=False, default=_json_default))
             period = 1.0 / UPDATE_HZ
             min_frame_gap = 1.0 / FRAME_MAX_FPS
+            next_update = 0.0
             while not ws.closed and not read_task.done():
-                t0 = time.monotonic()
+                # Woken by a new frame, by the page's "drawn", or when the next update is due: a
+                # frame goes out as soon as the page is ready for it (at most 15 a second); the
+                # other news about 15 times a second.
+                now = time.monotonic()
+                latest = self.feed.latest_frame()
+                ready = (latest is not None and latest[0] != client["sent_seq"]
+                         and (client["acked"] or now - client["sent_at"] > ACK_TIMEOUT_S))
+                frame_at = client["sent_at"] + min_frame_gap
+                send_frame = ready and now >= frame_at
+                if not send_frame and now < next_update:
+                    wake.clear()
+                    deadline = min(next_update, frame_at) if ready else next_update
+                    try:
+                        await asyncio.wait_for(wake.wait(), max(0.0, deadline - now))
+                    except asyncio.TimeoutError:
+                        pass
+                    continue
                 upd = self.feed.update_since(*counters)
                 if upd["samples"]:
                     counters[0] = upd["samples"][-1][0]
                 if upd["events"]:
                     counters[1] = upd["events"][-1]["seq"]
                 counters[2] = upd["sweep_n"]
-                latest = self.feed.latest_frame()
-                frame_due = (latest is not None and latest[0] != client["sent_seq"]
-                             and (client["acked"] or t0 - client["sent_at"] > ACK_TIMEOUT_S)
-                             and t0 - client["sent_at"] >= min_frame_gap * 0.9)
                 jpeg = None
-                if frame_due:
+                if send_frame:
                     seq, jpeg, info = self._jpeg(latest)
                     upd["frame"] = {**info, "seq": seq, "age_ms": 1000 * (time.monotonic() - latest[2])}
                 await ws.send_str(json.dumps(upd, allow_nan=False, default=_json_default))
@@ -258,16 +289,18 @@ class ViewServer:
                     client["capture"][latest[0]] = latest[2]
                     if len(client["capture"]) > 8:
                         client["capture"].pop(min(client["capture"]))
-                    client.update(acked=False, sent_seq=latest[0], sent_at=t0)
+                    client.update(acked=False, sent_seq=latest[0], sent_at=now)
                     self.frames_sent += 1
                 if upd["outcome"] is not None:
-                    ws._urbop_outcome_sent = True
-                await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+                    self._outcome_sent.add(id(ws))
+                next_update = now + period
         except (ConnectionResetError, asyncio.CancelledError):
             pass
         finally:
             read_task.cancel()
+            self._wakers.discard(wake)
             self._clients.discard(ws)
+            self._outcome_sent.discard(id(ws))
         return ws
 
     # -- frames -------------------------------------------------------------------------------
