@@ -1,7 +1,9 @@
 """What the live view costs the loop, and how late its pictures are, on `urbop run --sim`.
 
-In one run of this script, alternating (so that the machine's load falls on both alike):
+In one run of this script, alternating (so that the machine's load falls on all alike):
   * without --view;
+  * with --view and a plain WebSocket client that takes every frame and answers "drawn" at once
+    (urbop's own cost: the server's thread, downscaling and encoding, no browser);
   * with --view and a page open in headless Chromium (Debian's chromium, driven by playwright);
 and per condition the median over runs of each run's
   * frame-to-command p99 (frame available -> tilt in the mailbox, summary.json processing_ms),
@@ -66,6 +68,48 @@ def _tree_cpu_s(root: int, exclude: int | None = None) -> float:
     return total
 
 
+class SocketClient:
+    """A page without a browser: takes every frame over the view's WebSocket and acknowledges it
+    at once (in a thread of this script, with its own event loop)."""
+
+    def __init__(self) -> None:
+        self.url = ""
+        self.frames = 0
+        self._th: threading.Thread | None = None
+
+    def goto(self, url: str) -> None:
+        if url == "about:blank":
+            if self._th is not None:
+                self._th.join(30)
+            return
+        self.url, self.frames = url, 0
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    def evaluate(self, _expr: str) -> int:
+        return self.frames
+
+    def _run(self) -> None:
+        import asyncio
+
+        import aiohttp
+
+        async def client() -> None:
+            async with aiohttp.ClientSession() as s, s.ws_connect(self.url + "ws") as ws:
+                header = None
+                async for msg in ws:
+                    if msg.type == aiohttp.WSMsgType.BINARY and header is not None:
+                        self.frames += 1
+                        await ws.send_str(json.dumps({"type": "drawn", "seq": header["seq"]}))
+                    elif msg.type == aiohttp.WSMsgType.TEXT:
+                        header = json.loads(msg.data).get("frame", header)
+
+        try:
+            asyncio.run(client())
+        except Exception:  # noqa: BLE001 - the run ended and closed the server
+            pass
+
+
 def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
     out = workdir / tag
     cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
@@ -107,7 +151,7 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
         stats["page_frames_drawn"] = page.evaluate("window.urbopView ? window.urbopView.framesShown : 0") - shown0
         page.goto("about:blank")
     if p.returncode != 0:
-        raise SystemExit(f"run failed ({p.returncode}): {err}")
+        return {"failed": f"exit {p.returncode}: {err.strip().splitlines()[-1] if err.strip() else ''}"}
     s = json.loads((out / "summary.json").read_text())
     return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
             "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
@@ -129,21 +173,27 @@ def main() -> None:
         raise SystemExit("benchmarks/view.py needs Debian's chromium (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
-    res: dict[str, list[dict]] = {"without a page": [], "with a page open": []}
+    res: dict[str, list[dict]] = {"without a page": [], "socket client": [], "with a page open": []}
+    sock = SocketClient()
+    failed: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(dir=tmp), executable_path=chromium,
                                                     args=CHROMIUM_ARGS, headless=True,
                                                     viewport={"width": 1400, "height": 1000})
         page = ctx.new_page()
         for k in range(a.runs):
-            for name, pg in (("without a page", None), ("with a page open", page)):
-                r = one_run(a.duration, Path(tmp), f"{'p' if pg else 'n'}{k}", pg)
+            for name, pg in (("without a page", None), ("socket client", sock), ("with a page open", page)):
+                r = one_run(a.duration, Path(tmp), f"{name[:4]}{k}", pg)
+                if "failed" in r:
+                    failed.setdefault(name, []).append(r["failed"])
+                    print(f"  run {k + 1} {name:17s}: FAILED ({r['failed']}); left out of the medians", flush=True)
+                    continue
                 res[name].append(r)
                 v = r["view"]
                 lat = (v.get("page_latency_ms") or {})
                 print(f"  run {k + 1} {name:17s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
                       f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}, urbop "
-                      f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores" if pg else "")
+                      f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores" if pg is page else "")
                       + f", load {r['load']:.1f}"
                       + (f"; page drew {v.get('page_frames_drawn')} frames of {v.get('frames_published')}, latency "
                          f"median {lat.get('median') or float('nan'):.0f} ms p99 {lat.get('p99') or float('nan'):.0f} ms"
@@ -151,16 +201,22 @@ def main() -> None:
         ctx.close()
     med = {name: {k: statistics.median(r[k] for r in rs) for k in ("frame_to_command_p99_ms", "lateness_p99_ms")}
            for name, rs in res.items()}
-    base, view = med["without a page"], med["with a page open"]
-    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition (medians of the per-run p99s):")
-    print(f"  {'':28s} {'without a page':>15s} {'with a page open':>17s}   ratio  (target <= 1.10)")
+    base, bare, view = med["without a page"], med["socket client"], med["with a page open"]
+    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition (medians of the per-run p99s; "
+          f"ratios to 'without a page', target <= 1.10):")
+    print(f"  {'':30s} {'without a page':>15s} {'socket client':>14s} {'ratio':>6s} {'page in Chromium':>17s} {'ratio':>6s}")
     for key, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
                        ("lateness_p99_ms", "streamer lateness p99 (ms)")):
-        print(f"  {label:28s} {base[key]:15.2f} {view[key]:17.2f}   {view[key] / base[key]:5.2f}")
+        print(f"  {label:30s} {base[key]:15.2f} {bare[key]:14.2f} {bare[key] / base[key]:6.2f} {view[key]:17.2f} "
+              f"{view[key] / base[key]:6.2f}")
     cores = {name: statistics.median(r["urbop_cores"] for r in rs) for name, rs in res.items()}
-    print(f"  {'urbop CPU (cores, incl. vurc)':28s} {cores['without a page']:15.2f} {cores['with a page open']:17.2f}   "
-          f"{cores['with a page open'] / cores['without a page']:5.2f}   (the browser: "
-          f"{statistics.median(r['browser_cores'] for r in res['with a page open']):.2f} cores more)")
+    print(f"  {'urbop CPU (cores, incl. vurc)':30s} {cores['without a page']:15.2f} {cores['socket client']:14.2f} "
+          f"{cores['socket client'] / cores['without a page']:6.2f} {cores['with a page open']:17.2f} "
+          f"{cores['with a page open'] / cores['without a page']:6.2f}")
+    print(f"  the browser's own CPU: {statistics.median(r['browser_cores'] for r in res['with a page open']):.2f} cores "
+          f"(of the machine's {os.cpu_count()})")
+    for name, why in failed.items():
+        print(f"  FAILED runs ({name}): {len(why)}: {'; '.join(why)}")
     lats = [r["view"].get("page_latency_ms", {}).get("median") for r in res["with a page open"]]
     lats = [x for x in lats if x is not None]
     drawn = [r["view"].get("page_frames_drawn", 0) / a.duration for r in res["with a page open"]]

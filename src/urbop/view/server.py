@@ -55,7 +55,8 @@ def view_port(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: a free one), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: a free one), got {text!r} (to give "
+                                         f"--view no port before a positional argument, put --view after it)") from None
     if not 0 <= v <= 65535:
         raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: a free one), got {text!r}")
     return v
