@@ -328,3 +328,45 @@ def test_urbop_view_plays_a_finished_record_once(tmp_path):
     assert r.returncode == 0, r.stderr
     assert seen["hello"]["kind"] == "record" and seen["frames"] >= 5 and seen["samples"] == 120
     assert seen["outcome"]["text"] == "record played: complete (duration); settled to 1 cm at 2.17 s"
+
+
+# -- the loop's hook --------------------------------------------------------------------------
+def test_the_live_loop_publishes_every_frame_to_the_feed_and_nothing_without_view():
+    """run_loop(on_view=feed.loop_step) with the in-process twin arm: each processed frame is
+    published (by reference), each gives a plot sample with the reported tilt; without --view the
+    command gives the loop no view hook at all."""
+    import argparse
+    import types
+
+    from test_robot_run import rig_setup
+
+    from conftest import small_camera_overrides
+    from urbop.commands.flags import start_view
+    from urbop.commands.run import _view_hooks
+    from urbop.config import load_config
+    from urbop.control.controller import make_controller
+    from urbop.robot.run import run_loop
+
+    writers = types.SimpleNamespace(event=lambda kind, data: None)
+    assert _view_hooks(None, writers) == {"on_event": writers.event}
+    assert start_view(argparse.Namespace(view=None, view_host=None), "run", {}, command="urbop run") == (None, None)
+
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    feed = ViewFeed("run-sim")
+    images = []
+    rig.start()
+    try:
+        res = run_loop(cfg, source=src, arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=1.5, on_started=rig.release,
+                       on_step=lambda step: images.append(step.image), **_view_hooks(feed, writers))
+    finally:
+        rig.stop()
+    assert res.reason == "duration" and arm.stopped
+    assert feed.frames_published == res.frames == len(images) > 5
+    assert feed.latest_frame()[1] is images[-1]
+    u = feed.update_since(0, 0, 0)
+    assert len(u["samples"]) == res.frames
+    assert any(s[6] is not None and abs(s[6]) > 1e-4 for s in u["samples"])      # the tilt the arm reported
+    assert u["state"]["frames"] == res.frames and u["state"]["mailbox"] in ("track", "hold", "level")
+    assert [e["kind"] for e in u["events"]][:1] == ["started"] and u["events"][-1]["kind"] == "stopped"
