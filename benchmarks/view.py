@@ -183,7 +183,7 @@ def main() -> None:
         page = ctx.new_page()
         for k in range(a.runs):
             for name, pg in (("without a page", None), ("socket client", sock), ("with a page open", page)):
-                r = one_run(a.duration, Path(tmp), f"{name[:4]}{k}", pg)
+                r = one_run(a.duration, Path(tmp), f"{name.split()[0]}-{name.split()[-1]}-{k}", pg)
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {k + 1} {name:17s}: FAILED ({r['failed']}); left out of the medians", flush=True)

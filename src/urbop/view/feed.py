@@ -15,6 +15,7 @@ import math
 import threading
 import time
 from collections import deque
+from itertools import islice
 from typing import Any, Callable, Iterable, Mapping
 
 # Plot samples kept for the page (at 30 Hz, 50 s; the page shows the last 20 s).
@@ -144,8 +145,10 @@ class ViewFeed:
     def update_since(self, sample_seq: int, event_seq: int, sweep_n: int) -> dict[str, Any]:
         """What a page that has seen up to these counters has not seen yet (JSON-safe)."""
         with self._lock:
-            samples = [s for s in self._samples if s[0] > sample_seq] if self._samples and \
-                self._samples[-1][0] > sample_seq else []
+            # Sample numbers are consecutive: the new ones are the last n (no scan of the ring
+            # while the loop may be waiting for the lock).
+            n_new = min(len(self._samples), self._sample_seq - sample_seq)
+            samples = list(islice(reversed(self._samples), n_new))[::-1] if n_new > 0 else []
             events = [e for e in self._events if e[0] > event_seq]
             sweep = self._sweep[sweep_n:]
             state = self._state
