@@ -394,31 +394,36 @@ def prepare(plan: SweepPlan, out: Path, resume: bool) -> set[int]:
 
 
 def append_trials(plan: SweepPlan, out: Path, results_file, done: Sequence[tuple[Trial, dict, np.ndarray]],
-                  cols: Sequence[str] | None = None) -> None:
+                  cols: Sequence[str] | None = None) -> list[dict]:
     """Finished trials (trial, metrics, trace (n, 3) of t, x, y) onto disk: traces first, to
     ``traces/``, then their rows appended to ``results.csv`` (open in ``results_file``) in one
-    write, so that a row on disk is a finished trial and an interrupt leaves no partial row."""
+    write, so that a row on disk is a finished trial and an interrupt leaves no partial row.
+    Returns the rows written."""
     if not done:
-        return
+        return []
     cols = cols or plan.columns()
     first = min(t.index for t, _, _ in done)
     np.savez_compressed(out / "traces" / f"trials-{first:06d}.npz", index=np.array([t.index for t, _, _ in done]),
                         **{f"t{t.index}": np.asarray(tr, dtype=np.float32) for t, _, tr in done})
     buf = io.StringIO()
-    csv.writer(buf).writerows([[_cell(plan.result_row(t, m).get(c)) for c in cols] for t, m, _ in done])
+    rows = [plan.result_row(t, m) for t, m, _ in done]
+    csv.writer(buf).writerows([[_cell(r.get(c)) for c in cols] for r in rows])
     results_file.write(buf.getvalue())   # one write: an interrupt lands before or after it
     results_file.flush()
     os.fsync(results_file.fileno())
+    return rows
 
 
 def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local", address: str | None = None,
                jobs: int | None = None, resume: Sequence[bool] | bool = False,
-               progress: Callable[[int, int], None] | None = None) -> list[dict]:
+               progress: Callable[[int, int], None] | None = None,
+               on_rows: Callable[[int, list[dict]], None] | None = None) -> list[dict]:
     """Run several sweeps (plan, output folder) together: trials of all of them that share a
     batch key are stepped in the same batches. Per sweep, the trials not yet in
     ``results.csv`` run; rows are appended chunk by chunk (traces first, to ``traces/``), so a
     row on disk is a finished trial. Ctrl-C stops the engine: what finished is on disk, and
-    ``--resume`` runs the rest. Returns one status dict per sweep."""
+    ``--resume`` runs the rest. ``on_rows(k, rows)`` sees the result rows of sweep ``k`` once
+    they are on disk (the live view). Returns one status dict per sweep."""
     from urbop.experiments.engines import make_engine
 
     resumes = [resume] * len(sweeps) if isinstance(resume, bool) else list(resume)
@@ -443,8 +448,10 @@ def run_sweeps(sweeps: Sequence[tuple[SweepPlan, Path]], *, engine: str = "local
                 mine = [(i, m, tr) for (kk, i), m, tr in results if kk == k]
                 if not mine:
                     continue
-                append_trials(plan, out, files[k], [(by_index[k][i], m, tr) for i, m, tr in mine], cols[k])
+                rows = append_trials(plan, out, files[k], [(by_index[k][i], m, tr) for i, m, tr in mine], cols[k])
                 n_done += len(mine)
+                if on_rows is not None:
+                    on_rows(k, rows)
             if progress:
                 progress(n_done, total)
     except KeyboardInterrupt:
