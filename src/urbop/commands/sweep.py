@@ -144,7 +144,7 @@ def _execute_many(sweeps, args: argparse.Namespace, label: str, resumes) -> list
 
     from urbop.commands.flags import close_view, start_view
 
-    feed, server = start_view(args, "sweep", {"title": label, "controller": sweeps[0][0].cfg.control.controller},
+    feed, server = start_view(args, "sweep", {"title": label, "controller": sweeps[0][0].controller},
                               command="urbop sweep")
     on_rows = None
     if feed is not None:

@@ -220,6 +220,11 @@ class SweepPlan:
     def chunks(self, items: Sequence[tuple[Any, TrialSpec]], workers: int) -> list:
         return chunks(items, workers)
 
+    @property
+    def controller(self) -> str:
+        """The controller every trial runs (the rig's plan has the same attribute)."""
+        return self.cfg.control.controller
+
     def columns(self) -> list[str]:
         return columns(self)
 
