@@ -15,7 +15,8 @@ seed. Reported: the largest speed such that it and every smaller speed tried are
 
 Rates: 3 Hz moves of 0.3 s (the paper's), and servo streaming at 30 Hz (lookahead 0.05 s).
 Controllers: the PID with its best gains for that rate (from ``--tune-pid``; 3 Hz: the
-configuration defaults), the constrained LQR (defaults), and pole placement (defaults).
+configuration defaults), the constrained LQR (defaults), pole placement (defaults), and in
+servo mode the mpc (a plan of tilt ramps at the arm's rate limit, defaults).
 
     PYTHONPATH=src python benchmarks/controllers.py [--seeds N] [--phases N] [--quick] [--only NAME]
     PYTHONPATH=src python benchmarks/controllers.py --tune-pid coarse|fine [--rate RATE]
@@ -54,6 +55,11 @@ PID_BEST = {
                                 "control.kd_rad_s_per_m": 0.75, "control.derivative_cutoff_hz": 5.0},
 }
 CONTROLLERS = ("pid", "lqr", "place")
+SERVO_ONLY = ("mpc",)        # plans the streamed arm only
+
+
+def controllers_for(rate: str) -> tuple[str, ...]:
+    return CONTROLLERS + (SERVO_ONLY if RATES[rate]["actuator.mode"] == "servo" else ())
 STARTS_MM = ((80.0, 0.0), (80.0 / math.sqrt(2.0), 80.0 / math.sqrt(2.0)))
 KICK_SPEEDS = (0.05, 0.10, 0.125, 0.15, 0.175, 0.20, 0.225, 0.25, 0.275, 0.30, 0.35)
 
@@ -165,7 +171,7 @@ def update_timing(rate: str, repeat: int = 3) -> dict[str, tuple[float, float]]:
     from urbop.control.controller import make_controller
 
     out = {}
-    for name in CONTROLLERS:
+    for name in controllers_for(rate):
         # Warm-up: the first run imports python-control and scipy.
         simulate(load_config(overrides={**REALISTIC, **RATES[rate], **controller_overrides(name, rate),
                                         "sim.duration_s": 1.0}))
@@ -197,7 +203,7 @@ def main() -> None:
     ap.add_argument("--tune-pid", choices=tuple(PID_GRIDS), help="grid-search the PID gains instead")
     ap.add_argument("--rate", choices=tuple(RATES), help="only this arm rate")
     ap.add_argument("--timing", action="store_true", help="only the controllers' update time per frame")
-    ap.add_argument("--only", choices=CONTROLLERS, help="one controller")
+    ap.add_argument("--only", choices=CONTROLLERS + SERVO_ONLY, help="one controller (mpc: servo only)")
     args = ap.parse_args()
     seeds, phases = (1, 3) if args.quick else (args.seeds, args.phases)
     t0 = time.perf_counter()
@@ -219,7 +225,8 @@ def main() -> None:
         print(f"\n== {rate} ==")
         print(f"{'controller':10} {'1 cm med/worst s':>17} {'5 mm med/worst s':>17} {'overshoot med/max mm':>21} "
               f"{'steady |r| med/max mm':>22} {'kick held x/diag m/s':>21} {'fell':>5}")
-        for name in (args.only,) if args.only else CONTROLLERS:
+        names = controllers_for(rate)
+        for name in ((args.only,) if args.only in names else ()) if args.only else names:
             o = controller_overrides(name, rate)
             st = step_stats(o, rate, seeds, phases)
             if args.quick:
@@ -253,6 +260,10 @@ def main() -> None:
             ("30 Hz: steady-state mean |r|, median <= 0.5 mm", 1e3 * r30["ss_med"], 0.5),
             ("30 Hz: every kick up to 0.25 m/s (along x) held", -r30["kick_x"], -0.25),
         ]
+        rm = results.get(("servo streamed at 30 Hz", "mpc"))
+        checks.append(("30 Hz (issue 14): lqr settling to 1 cm, median <= 0.63 s", r30["s1_med"], 0.63))
+        if rm is not None:
+            checks.append(("30 Hz (issue 14): mpc settling to 1 cm, median <= 0.63 s", rm["s1_med"], 0.63))
         for text, value, limit in checks:
             ok = value <= limit + 1e-9
             shown = -value if limit < 0 else value

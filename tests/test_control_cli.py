@@ -20,6 +20,15 @@ def test_cli_lqr_names_the_controller_and_its_gains_in_si(cli, tmp_path):
     assert "gains (SI): kx_rad_per_m" in stdout
 
 
+def test_cli_mpc_streamed_names_its_plan(cli, tmp_path):
+    s, stdout = summary(cli, tmp_path, "--controller", "mpc", "--mode", "servo", "--rate-hz", "30")
+    c = s["controller"]
+    assert c["type"] == "mpc" and s["settled"]
+    assert c["weights"] == {"q_pos_per_m2": 1000.0, "q_vel_s2_per_m2": 14.0, "r_per_rad2": 2.0}
+    assert c["model"]["dt_s"] == pytest.approx(1 / 30) and c["constrained_moves"] == 30
+    assert "tilt at the end of each period" in c["plan"]
+
+
 def test_cli_place_with_the_papers_poles_and_the_paper_pid_preset(cli, tmp_path):
     s, _ = summary(cli, tmp_path, "--controller", "place", "--poles", "-1,-2")
     b = 3 / 5 * 9.81
@@ -37,7 +46,8 @@ def test_cli_place_with_the_papers_poles_and_the_paper_pid_preset(cli, tmp_path)
     (["--poles", "-1,-2", "--controller", "pid"], "--poles sets the poles of the place controller; the controller is 'pid'"),
     (["--preset", "paper", "--kd", "0.3"], "--preset paper sets the PID gains; it cannot be combined with --kd"),
     (["--preset", "paper", "--controller", "lqr"], "--preset paper sets PID gains, but --controller lqr has none"),
-    (["--controller", "mpc"], "argument --controller: invalid choice: 'mpc'"),
+    (["--controller", "mpcc"], "argument --controller: invalid choice: 'mpcc'"),
+    (["--controller", "mpc"], "'control.controller' = 'mpc' plans the streamed arm: it needs 'actuator.mode' = 'servo'"),
 ])
 def test_cli_bad_control_flags_are_one_line(cli, tmp_path, args, match):
     p = cli("sim", "--no-render", "--duration", "1", "--out", str(tmp_path / "o"), *args)

@@ -10,7 +10,7 @@ import pytest
 from urbop.config import load_config
 from urbop.control.controller import ControlOutput, Measurement, make_controller
 from urbop.control.pid import PAPER_GAINS, PAPER_UNIT_SI
-from urbop.control.statefb import ConstrainedLqr, lqr_design, arm_model
+from urbop.control.statefb import ConstrainedLqr, lqr_design, arm_model, servo_gap_for, servo_step
 from urbop.control.actuation import ActuatorTiming
 from urbop.errors import ConfigError
 from urbop.sim.closedloop import simulate
@@ -47,6 +47,41 @@ def test_every_controller_conforms_to_the_interface(name, mode):
     ctrl.reset()
     first = ctrl.update(Measurement(0.0, (0.0, 0.0)))
     assert all(abs(a) < 1e-3 for a in first.tilt_rad)
+
+
+def test_mpc_conforms_to_the_interface_streamed_and_is_refused_in_move_mode():
+    cfg = load_config(overrides={"control.controller": "mpc", **SERVO_30})
+    ctrl = make_controller(cfg)
+    assert ctrl.name == "mpc"
+    max_tilt = math.radians(cfg.limits.max_tilt_deg)
+    outs = [ctrl.update(Measurement(k / 30, (0.09 - 0.001 * k, -0.05), (0.0, 0.0), now_s=(k + 1) / 30,
+                                    next_pickup_s=(k + 1) / 30)) for k in range(20)]
+    assert all(abs(a) <= max_tilt + 1e-12 for o in outs for a in o.tilt_rad)
+    assert outs[5].tilt_rad[0] < 0 and outs[5].tilt_rad[1] > 0
+    json.dumps(ctrl.describe())
+    with pytest.raises(ConfigError, match="'mpc' plans the streamed arm"):
+        load_config(overrides={"control.controller": "mpc"})
+
+
+@pytest.mark.parametrize("step_deg", [0.01, 0.5, 1.5, 1.9, 2.0, 3.0])
+def test_servo_gap_turns_the_twins_servo_arm_by_the_planned_step(step_deg):
+    """servo_gap_for inverts the twin's servo arm (first-order lag, rate-clipped per axis) over
+    one period: stepping the sim's actuator with that target turns the plate by the step."""
+    from urbop.config import ActuatorConfig, LimitsConfig
+    from urbop.sim.actuator import TiltActuator
+
+    T, tau, rate = 1 / 30, 0.05, math.radians(60.0)
+    step = math.radians(step_deg)
+    gap = servo_gap_for(step, T, tau, rate)
+    assert servo_step(gap, T, tau, rate) == pytest.approx(min(step, rate * T), rel=1e-6)
+    dt = 1e-4
+    act = TiltActuator(ActuatorConfig(mode="servo", servo_rate_hz=1000.0, servo_lookahead_s=tau, latency_s=0.0),
+                   LimitsConfig(max_tilt_deg=7.0, max_tilt_rate_deg_s=60.0), dt)
+    act.tilt[0] = math.radians(1.0)
+    act.command((math.radians(1.0) + gap, 0.0))
+    for i in range(round(T / dt)):
+        act.step(i)
+    assert act.tilt[0] - math.radians(1.0) == pytest.approx(min(step, rate * T), rel=2e-3, abs=1e-6)
 
 
 def test_model_based_controllers_level_the_plate_when_the_ball_is_lost():
@@ -149,6 +184,22 @@ def test_lqr_streamed_at_30hz_settles_faster_than_at_3hz():
     t1_30 = [r.metrics.settling_time_1cm_s for r in r30]              # 0.68 / 0.70 s
     t1_3 = [r.metrics.settling_time_1cm_s for r in r3]                # 0.90 / 1.20 s
     assert np.median(t1_30) < np.median(t1_3) and max(t1_30) < max(t1_3)
+
+
+def test_mpc_streamed_at_30hz_settles_sooner_than_the_lqr():
+    """Streamed at 30 Hz from 8 cm along x the mpc settles a frame or more before the lqr (the
+    benchmark's median over both starts is 0.62 s, issue 14's target 0.63 s; along x alone it
+    is 0.67 s, the diagonal 0.60 s)."""
+    rm = over_phases({"control.controller": "mpc", **SERVO_30}, period_s=1 / 30)
+    rl = over_phases({"control.controller": "lqr", **SERVO_30}, period_s=1 / 30)
+    assert all(not r.fell_off and r.metrics.settled for r in rm)
+    tm = [r.metrics.settling_time_1cm_s for r in rm]                    # measured 0.667 / 0.667 s
+    tl = [r.metrics.settling_time_1cm_s for r in rl]                    # 0.733 / 0.767 s
+    assert np.median(tm) <= 0.7 and max(tm) <= 0.72 and np.median(tm) < np.median(tl), (tm, tl)
+    t5 = [r.metrics.settling_time_5mm_s for r in rm]
+    assert np.median(t5) <= 0.85, t5                                   # 0.73 s
+    ss = [r.metrics.steady_state_error_mean_m for r in rm]
+    assert np.median(ss) <= 0.6e-3, ss
 
 
 def test_lqr_holds_a_kick_from_the_centre():

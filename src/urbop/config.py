@@ -96,7 +96,7 @@ class RenderConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    controller: str = _f("lqr", choices=("pid", "place", "lqr"))
+    controller: str = _f("lqr", choices=("pid", "place", "lqr", "mpc"))
     kp_rad_per_m: float = _f(0.20, lo=0.0, hi=50.0)
     ki_rad_per_m_s: float = _f(0.02, lo=0.0, hi=50.0)
     kd_rad_s_per_m: float = _f(0.30, lo=0.0, hi=50.0)
@@ -114,6 +114,9 @@ class ControlConfig:
     lqr_servo_q_vel_s2_per_m2: float = _f(10.0, lo=0.0, hi=1e9)   # the same weight in servo mode
     lqr_r_per_rad2: float = _f(2.0, lo=0.0, hi=1e9, lo_open=True)
     lqr_horizon_s: float = _f(1.0, lo=0.0, hi=10.0)
+    mpc_q_pos_per_m2: float = _f(1000.0, lo=0.0, hi=1e9, lo_open=True)
+    mpc_q_vel_s2_per_m2: float = _f(14.0, lo=0.0, hi=1e9)
+    mpc_r_per_rad2: float = _f(2.0, lo=0.0, hi=1e9, lo_open=True)
     kf_meas_sigma_m: float = _f(0.001, lo=0.0, hi=0.05, lo_open=True)
     kf_accel_sigma_mps2: float = _f(0.03, lo=0.0, hi=100.0)
     kf_init_speed_sigma_mps: float = _f(0.5, lo=0.0, hi=10.0, lo_open=True)
@@ -413,6 +416,9 @@ def _check_consistency(config: Config) -> None:
     if c.pid_preset != "none" and c.controller != "pid":
         raise ConfigError(f"'control.pid_preset' = {c.pid_preset!r} is a set of PID gains; it needs "
                           f"'control.controller' = 'pid', not {c.controller!r}")
+    if c.controller == "mpc" and config.actuator.mode != "servo":
+        raise ConfigError("'control.controller' = 'mpc' plans the streamed arm: it needs 'actuator.mode' = "
+                          "'servo' (--mode servo), not 'move' (in move mode use lqr, whose plan has the rate limit)")
     if c.controller == "place":
         p1, p2 = c.place_poles_per_s
         if p1 >= 0 or p2 >= 0 or p1 == p2:

@@ -43,9 +43,10 @@ def add_controller_flags(p: argparse.ArgumentParser) -> None:
                    help="PID Kp, rad of tilt per m of error (selects the PID)")
     p.add_argument("--ki", metavar="RAD_PER_M_S", type=cli.nonneg_float, help="PID Ki, rad per (m s)")
     p.add_argument("--kd", metavar="RAD_S_PER_M", type=cli.nonneg_float, help="PID Kd, rad per (m/s)")
-    p.add_argument("--controller", choices=("pid", "place", "lqr"),
+    p.add_argument("--controller", choices=("pid", "place", "lqr", "mpc"),
                    help="pid: PID on the raw measurement; place: pole placement; lqr: constrained "
-                        "LQR (both with a Kalman filter and latency compensation); default lqr, or pid when "
+                        "LQR; mpc (servo mode only): a plan of tilt ramps at the arm's rate limit "
+                        "(all three with a Kalman filter and latency compensation); default lqr, or pid when "
                         "--kp/--ki/--kd/--preset are given, place when --poles is")
     p.add_argument("--preset", choices=("paper",),
                    help="PID gains of the UR3e paper (Kp 1.4, Ki 0.13, Kd 3.7 in a fitted unit of "

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "rate_hz, move_time, or any numeric [control]/[actuator] key")
     p.add_argument("--units", choices=("si", "paper"), default="si",
                    help="units of kp/ki/kd in --set: SI (rad/m, rad/(m s), rad s/m) or the paper's (x 0.068)")
-    p.add_argument("--controller", choices=("pid", "lqr", "place"),
+    p.add_argument("--controller", choices=("pid", "lqr", "place", "mpc"),
                    help="controller (default: pid if a PID gain is swept, else the configuration's)")
     p.add_argument("--starts", metavar="corners|center|X,Y;X,Y",
                    help="release points, mm (default: the configuration's sim.start_mm)")

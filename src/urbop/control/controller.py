@@ -98,7 +98,7 @@ def estimator_config(cfg: Config) -> "EstimatorConfig":
 
 
 def make_controller(cfg: Config) -> BallController:
-    """Build the configured controller (``control.controller``: pid | place | lqr).
+    """Build the configured controller (``control.controller``: pid | place | lqr | mpc).
 
     ``control.pid_preset = 'paper'`` gives the PID the UR3e paper's gains (Kp 1.4, Ki 0.13,
     Kd 3.7) in SI through the fitted paper unit, instead of the three gain keys.
@@ -130,9 +130,10 @@ def make_controller(cfg: Config) -> BallController:
                           f"negative numbers (1/s)")
     return StateFeedbackController(
         c.controller, cfg.ball.k * 9.81, timing, estimator_config(cfg), place_poles=poles,
-        lqr_weights=(c.lqr_q_pos_per_m2,
-                     c.lqr_servo_q_vel_s2_per_m2 if timing.mode == "servo" else c.lqr_q_vel_s2_per_m2,
-                     c.lqr_r_per_rad2), setpoint=setpoint,
+        lqr_weights=((c.mpc_q_pos_per_m2, c.mpc_q_vel_s2_per_m2, c.mpc_r_per_rad2) if c.controller == "mpc" else
+                     (c.lqr_q_pos_per_m2,
+                      c.lqr_servo_q_vel_s2_per_m2 if timing.mode == "servo" else c.lqr_q_vel_s2_per_m2,
+                      c.lqr_r_per_rad2)), setpoint=setpoint,
         friction_compensation=c.friction_compensation, lqr_horizon_s=c.lqr_horizon_s,
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
         stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,

@@ -25,6 +25,7 @@ lost.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -261,6 +262,49 @@ def unit_move_response(b: float, timing: ActuatorTiming, lead_s: float) -> tuple
     return dp, dv
 
 
+
+def servo_step(gap: float, period_s: float, lookahead_s: float, max_rate: float) -> float:
+    """How far the servo arm turns in ``period_s`` towards a target ``gap`` away (rad): a
+    first-order lag of time constant ``lookahead_s`` whose rate is clipped at ``max_rate``
+    (the twin's servo behaviour): at its rate limit while the gap exceeds ``max_rate x
+    lookahead``, then the exponential approach."""
+    g = abs(gap)
+    if lookahead_s <= 0:
+        moved = g if max_rate <= 0 else min(g, max_rate * period_s)
+    elif max_rate <= 0 or g <= max_rate * lookahead_s:
+        moved = g * (1.0 - math.exp(-period_s / lookahead_s))
+    else:
+        t_sat = (g - max_rate * lookahead_s) / max_rate
+        if t_sat >= period_s:
+            moved = max_rate * period_s
+        else:
+            moved = max_rate * t_sat + max_rate * lookahead_s * (1.0 - math.exp(-(period_s - t_sat) / lookahead_s))
+    return math.copysign(moved, gap)
+
+
+def servo_gap_for(step: float, period_s: float, lookahead_s: float, max_rate: float) -> float:
+    """The target gap (rad) that turns the servo arm by ``step`` in ``period_s``: the inverse
+    of :func:`servo_step` (monotone), by bisection. A step the rate limit cannot make in one
+    period gets the gap that makes it turn at its limit the whole period."""
+    s = abs(step)
+    if s == 0.0:
+        return 0.0
+    if max_rate > 0 and s >= max_rate * period_s:
+        return math.copysign(max_rate * (period_s + lookahead_s), step)
+    lo, hi = 0.0, s
+    while servo_step(hi, period_s, lookahead_s, max_rate) < s:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if servo_step(mid, period_s, lookahead_s, max_rate) < s:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-10:
+            break
+    return math.copysign(0.5 * (lo + hi), step)
+
+
 # -- run time ------------------------------------------------------------------------------
 class StateFeedbackController:
     """``place`` or ``lqr`` with the Kalman filter and latency compensation (see module doc)."""
@@ -271,8 +315,11 @@ class StateFeedbackController:
                  lqr_horizon_s: float = 0.0, rest_band_m: float = 0.0, rest_speed_mps: float = 0.0,
                  stuck_integral_rad_per_m_s: float = 0.0, stuck_integral_limit_rad: float = 0.0,
                  stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015) -> None:
-        if kind not in ("place", "lqr"):
-            raise ValueError(f"kind must be 'place' or 'lqr', got {kind!r}")
+        if kind not in ("place", "lqr", "mpc"):
+            raise ValueError(f"kind must be 'place', 'lqr' or 'mpc', got {kind!r}")
+        if kind == "mpc" and timing.mode != "servo":
+            raise ValueError("kind 'mpc' plans the streamed (servo) mode; in move mode the lqr's plan "
+                             "already has the rate limit exactly")
         self.name = kind
         self.b = b
         self.timing = timing
@@ -286,6 +333,19 @@ class StateFeedbackController:
             self._g = unit_move_response(b, timing, self.lead_s)
             self.design: LqrDesign | None = None
             self.constrained: ConstrainedLqr | None = None
+        elif kind == "mpc":
+            # The plan's decision is the tilt at the end of each period, reached by a ramp from
+            # where it is (a move of one period, no delay: the state is predicted to the
+            # instant the command takes effect); the rate limit is |u_i - u_(i-1)| <= rate T,
+            # exact, and the command sent is the target that makes the servo arm (its lag and
+            # rate limit, :func:`servo_gap_for`) turn that far in the period.
+            T = timing.period_s
+            ramp = dataclasses.replace(timing, mode="move", move_time_s=T, latency_s=0.0)
+            self.design = lqr_design(move_model(b, T, T, 0.0), *lqr_weights)
+            self.K = self.design.K
+            self.lead_s = 0.0
+            n_moves = max(1, math.ceil(lqr_horizon_s / T - 1e-9)) if lqr_horizon_s > 0 else 1
+            self.constrained = ConstrainedLqr.build(self.design, n_moves, ramp)
         else:
             self.design = lqr_design(arm_model(b, timing), *lqr_weights)
             self.K = self.design.K
@@ -351,6 +411,8 @@ class StateFeedbackController:
         u_from = self.timeline.at(t_eff)
         if self.name == "lqr":
             raw = self._lqr_command(pickup, t_eff, u_from)
+        elif self.name == "mpc":
+            raw = self._mpc_command(t_eff, u_from)
         else:
             raw = self._place_command(t_eff, u_from)
         offset = self._stuck_offset(now, est_now)
@@ -410,7 +472,7 @@ class StateFeedbackController:
         acc = self.setpoint.at(self._rel(t_s)).acc_mps2
         out = []
         roll = (0.0, 0.0)
-        if self.friction_compensation and not (self.name == "lqr" and self.constrained is not None):
+        if self.friction_compensation and self.constrained is None:
             # (The constrained LQR plans with the friction instead.)
             roll = self.estimator.rolling(vel[0], vel[1])
         for a in (0, 1):
@@ -453,6 +515,25 @@ class StateFeedbackController:
             del self._ff_by_pickup[:-3]
         return (cmd[0], cmd[1])
 
+    def _mpc_command(self, t_eff: float, u_from: XY) -> XY:
+        """The servo target for the plan of tilts at the end of each period (see __init__)."""
+        T = self.timing.period_s
+        st = self.estimator.predict(t_eff, self.timeline)
+        ref = self.setpoint.at(self._rel(t_eff))
+        ff = self._ff_tilt(t_eff + T / 2.0, st.bias_mps2, st.vel_mps)
+        speed = math.hypot(*st.vel_mps)
+        c = self.est_cfg.rolling_decel_mps2 if self.friction_compensation else 0.0
+        decel = ((c * abs(st.vel_mps[0]) / speed, c * abs(st.vel_mps[1]) / speed) if speed > 1e-9
+                 else (c / math.sqrt(2.0), c / math.sqrt(2.0)))
+        cmd = []
+        for a in (0, 1):
+            z = np.array([st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a], u_from[a] - ff[a]])
+            u = ff[a] + self.constrained.first_move(z, -self.max_tilt - ff[a], self.max_tilt - ff[a],
+                                                    decel[a], self.est_cfg.rolling_speed_mps)
+            gap = servo_gap_for(u - u_from[a], T, self.timing.lookahead_s, self.timing.max_rate_rad_s)
+            cmd.append(u_from[a] + gap)
+        return (cmd[0], cmd[1])
+
     def _past_targets(self, pickup: float, n: int, u_from: XY) -> list[XY]:
         """``u_{k-1}, ..., u_{k-n}``: the targets taken before this pick-up, newest first.
 
@@ -490,6 +571,9 @@ class StateFeedbackController:
     def describe(self) -> dict[str, Any]:
         e = self.est_cfg
         d: dict[str, Any] = {"type": self.name}
+        if self.name == "mpc":
+            d["plan"] = ("tilt at the end of each period (a ramp per period, |step| <= rate x period) over "
+                         f"{self.constrained.n_moves} periods, sent as the servo target that turns the arm so far")
         if self.name == "place":
             d["gains"] = {"kx_rad_per_m": float(self.K[0]), "kv_rad_s_per_m": float(self.K[1])}
             d["poles_per_s"] = list(self.poles)
