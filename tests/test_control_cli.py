@@ -24,7 +24,7 @@ def test_cli_mpc_streamed_names_its_plan(cli, tmp_path):
     s, stdout = summary(cli, tmp_path, "--controller", "mpc", "--mode", "servo", "--rate-hz", "30")
     c = s["controller"]
     assert c["type"] == "mpc" and s["settled"]
-    assert c["weights"] == {"q_pos_per_m2": 1000.0, "q_vel_s2_per_m2": 14.0, "r_per_rad2": 2.0}
+    assert c["weights"] == {"q_pos_per_m2": 1500.0, "q_vel_s2_per_m2": 20.0, "r_per_rad2": 2.0}
     assert c["model"]["dt_s"] == pytest.approx(1 / 30) and c["constrained_moves"] == 30
     assert "tilt at the end of each period" in c["plan"]
 
