@@ -112,7 +112,8 @@ class ControlConfig:
     lqr_q_pos_per_m2: float = _f(300.0, lo=0.0, hi=1e9, lo_open=True)
     lqr_q_vel_s2_per_m2: float = _f(3.0, lo=0.0, hi=1e9)
     lqr_servo_q_vel_s2_per_m2: float = _f(10.0, lo=0.0, hi=1e9)   # the same weight in servo mode
-    lqr_r_per_rad2: float = _f(2.0, lo=0.0, hi=1e9, lo_open=True)
+    lqr_r_per_rad2: float = _f(4.0, lo=0.0, hi=1e9, lo_open=True)
+    lqr_servo_r_per_rad2: float = _f(2.0, lo=0.0, hi=1e9, lo_open=True)   # the same weight in servo mode
     lqr_horizon_s: float = _f(1.0, lo=0.0, hi=10.0)
     mpc_q_pos_per_m2: float = _f(1500.0, lo=0.0, hi=1e9, lo_open=True)
     mpc_q_vel_s2_per_m2: float = _f(20.0, lo=0.0, hi=1e9)

@@ -133,7 +133,7 @@ def make_controller(cfg: Config) -> BallController:
         lqr_weights=((c.mpc_q_pos_per_m2, c.mpc_q_vel_s2_per_m2, c.mpc_r_per_rad2) if c.controller == "mpc" else
                      (c.lqr_q_pos_per_m2,
                       c.lqr_servo_q_vel_s2_per_m2 if timing.mode == "servo" else c.lqr_q_vel_s2_per_m2,
-                      c.lqr_r_per_rad2)), setpoint=setpoint,
+                      c.lqr_servo_r_per_rad2 if timing.mode == "servo" else c.lqr_r_per_rad2)), setpoint=setpoint,
         friction_compensation=c.friction_compensation, lqr_horizon_s=c.lqr_horizon_s,
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
         stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,
