@@ -175,9 +175,10 @@ def main() -> int:
         singles = [cell for cell in cells if cell not in ("nominal", "combined")]
         bad = [cell for cell in singles
                if not (stats[("lqr", cell)]["s1_worst"] <= 2.0 and stats[("lqr", cell)]["held_5mm"] == 1.0)]
-        print(f"  LQR every single-mismatch cell: 1 cm <= 2.0 s and holds 5 mm: "
-              f"{'met' if not bad else 'NOT met in ' + ', '.join(bad)} "
-              f"(worst 1 cm {_fmt(max(stats[('lqr', cell)]['s1_worst'] for cell in singles)) if singles else '-'} s)")
+        if singles:
+            good = len(singles) - len(bad)
+            print(f"  LQR every single-mismatch cell: 1 cm <= 2.0 s and holds 5 mm: "
+                  f"{'met' if not bad else 'NOT met in ' + ', '.join(bad)} ({good} of {len(singles)} cells met)")
         if "combined" in cells:
             s = stats[("lqr", "combined")]
             print(f"  LQR combined worst case settles (1 cm) <= 3.0 s: {'met' if s['s1_worst'] <= 3.0 else 'NOT met'} "

@@ -120,6 +120,7 @@ def make_controller(cfg: Config) -> BallController:
     from urbop.control.statefb import StateFeedbackController
 
     timing = ActuatorTiming.from_config(cfg.actuator, cfg.limits)
+    pickup_period_s = timing.period_s
     if timing.mode == "servo" and timing.period_s < 1.0 / cfg.camera.fps:
         # A new command comes once per camera frame, whatever the servo rate: design and plan
         # at the frame period (a 1 s plan at 125 Hz would be 125 moves, ~30 ms per frame).
@@ -137,4 +138,4 @@ def make_controller(cfg: Config) -> BallController:
         friction_compensation=c.friction_compensation, lqr_horizon_s=c.lqr_horizon_s,
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
         stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,
-        stuck_speed_mps=c.stuck_speed_mps)
+        stuck_speed_mps=c.stuck_speed_mps, pickup_period_s=pickup_period_s)

@@ -314,7 +314,8 @@ class StateFeedbackController:
                  setpoint: Setpoint | None = None, friction_compensation: bool = True,
                  lqr_horizon_s: float = 0.0, rest_band_m: float = 0.0, rest_speed_mps: float = 0.0,
                  stuck_integral_rad_per_m_s: float = 0.0, stuck_integral_limit_rad: float = 0.0,
-                 stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015) -> None:
+                 stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015,
+                 pickup_period_s: float | None = None) -> None:
         if kind not in ("place", "lqr", "mpc"):
             raise ValueError(f"kind must be 'place', 'lqr' or 'mpc', got {kind!r}")
         if kind == "mpc" and timing.mode != "servo":
@@ -359,6 +360,9 @@ class StateFeedbackController:
         self.stuck_limit = stuck_integral_limit_rad
         self.stuck_speed_mps = stuck_speed_mps
         self.stuck_band_m = stuck_band_m
+        # The streamer's own pick-up period (servo mode may stream faster than the frames come):
+        # the mpc holds each target from its pick-up to the pick-up after the next frame.
+        self.pickup_period_s = pickup_period_s if pickup_period_s else timing.period_s
         self.estimator = BallEstimator(est)
         self.timeline = TiltTimeline()
         self.reset()
@@ -412,7 +416,7 @@ class StateFeedbackController:
         if self.name == "lqr":
             raw = self._lqr_command(pickup, t_eff, u_from)
         elif self.name == "mpc":
-            raw = self._mpc_command(t_eff, u_from)
+            raw = self._mpc_command(now, pickup, t_eff, u_from)
         else:
             raw = self._place_command(t_eff, u_from)
         offset = self._stuck_offset(now, est_now)
@@ -515,9 +519,17 @@ class StateFeedbackController:
             del self._ff_by_pickup[:-3]
         return (cmd[0], cmd[1])
 
-    def _mpc_command(self, t_eff: float, u_from: XY) -> XY:
-        """The servo target for the plan of tilts at the end of each period (see __init__)."""
+    def _mpc_command(self, now: float, pickup: float, t_eff: float, u_from: XY) -> XY:
+        """The servo target for the plan of tilts at the end of each period (see __init__).
+
+        The target acts from ``t_eff`` until the next frame's command takes effect: the first
+        pick-up after the next frame arrives (one frame period from now), on the streamer's
+        pick-up grid. With pick-ups faster than the frames that hold is 32 or 40 ms at 125 Hz,
+        not the plan's 33.3 ms; the step asked of the arm is the plan's ramp over that hold."""
         T = self.timing.period_s
+        P = self.pickup_period_s
+        k = max(0, math.ceil((now + T - pickup) / P - 1e-9))
+        hold = max(P, pickup + k * P - pickup) if P < T - 1e-9 else T
         st = self.estimator.predict(t_eff, self.timeline)
         ref = self.setpoint.at(self._rel(t_eff))
         ff = self._ff_tilt(t_eff + T / 2.0, st.bias_mps2, st.vel_mps)
@@ -530,7 +542,8 @@ class StateFeedbackController:
             z = np.array([st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a], u_from[a] - ff[a]])
             u = ff[a] + self.constrained.first_move(z, -self.max_tilt - ff[a], self.max_tilt - ff[a],
                                                     decel[a], self.est_cfg.rolling_speed_mps)
-            gap = servo_gap_for(u - u_from[a], T, self.timing.lookahead_s, self.timing.max_rate_rad_s)
+            gap = servo_gap_for((u - u_from[a]) * hold / T, hold, self.timing.lookahead_s,
+                                self.timing.max_rate_rad_s)
             cmd.append(u_from[a] + gap)
         return (cmd[0], cmd[1])
 
