@@ -99,3 +99,33 @@ def test_run_refuses_mismatch_it_cannot_apply(cli, tmp_path):
     assert "Traceback" not in p.stderr
     p = cli("run", "--robot-ip", "127.0.0.1", "--config", str(conf), "--out", str(tmp_path / "o2"))
     assert p.returncode != 0 and "[mismatch] describes the simulated twin" in p.stderr
+
+
+# The robustness benchmark's base world (benchmarks/robustness.py), 3 Hz moves of 0.3 s.
+ROBUST_BASE = {"sim.render": False, "sim.measurement_noise_px": 0.0, "sim.measurement_noise_m": 0.001,
+               "camera.latency_s": 1.0 / 30.0, "ball.rolling_resistance": 0.002, "ball.stiction_mps2": 0.03,
+               "sim.start_mm": [80.0, 0.0], "sim.duration_s": 5.0}
+
+
+def test_a_ball_at_rest_is_not_flung_by_the_first_frames_noise():
+    """6 px of extra detector noise (the filter still believes 1 mm), the first pick-up between
+    the second and third frame: with a new track's velocity prior of 0.5 m/s the first move
+    tilted the plate 7 deg sideways and the ball fell off (issue 14's robustness matrix); with
+    0.05 m/s the sideways excursion stays under 40 mm and the ball settles."""
+    cfg = load_config(overrides={**ROBUST_BASE, "mismatch.detector_noise_px": 6.0, "sim.seed": 3})
+    r = simulate(cfg, actuator_phase_s=(1 / 3) / 4)
+    assert not r.fell_off
+    assert r.metrics.settling_time_1cm_s is not None and r.metrics.settling_time_1cm_s <= 2.0, r.metrics
+    y = [abs(row["ball_y_m"]) for row in r.rows]
+    assert max(y) < 0.05, max(y)                          # measured 38 mm (prior 0.5 m/s: off the plate)
+    old = simulate(load_config(overrides={**ROBUST_BASE, "mismatch.detector_noise_px": 6.0, "sim.seed": 3,
+                                          "control.kf_init_speed_sigma_mps": 0.5}), actuator_phase_s=(1 / 3) / 4)
+    assert old.fell_off                                   # the case this guards
+
+
+def test_lqr_holds_the_5mm_band_with_an_unknown_camera_latency_of_100ms():
+    """The model believes one frame (33 ms); the twin's camera delivers 100 ms after capture."""
+    runs = [simulate(load_config(overrides={**ROBUST_BASE, "mismatch.camera_latency_s": 0.1, "sim.seed": k + 1}),
+                     actuator_phase_s=k * (1 / 3) / 4) for k in range(4)]
+    t5 = [r.metrics.settling_time_5mm_s for r in runs]
+    assert all(not r.fell_off for r in runs) and all(t is not None for t in t5), t5   # measured 3.3-4.8 s
