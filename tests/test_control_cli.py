@@ -29,6 +29,15 @@ def test_cli_mpc_streamed_names_its_plan(cli, tmp_path):
     assert "tilt at the end of each period" in c["plan"]
 
 
+def test_cli_run_refuses_the_mpc_in_one_line(cli, tmp_path):
+    for where in (["--sim"], ["--robot-ip", "127.0.0.1"]):
+        p = cli("run", *where, "--controller", "mpc", "--mode", "servo", "--out", str(tmp_path / "o"))
+        assert p.returncode == 2
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and "--controller mpc is for 'urbop sim' only" in lines[0], p.stderr
+        assert not (tmp_path / "o").exists()
+
+
 def test_cli_place_with_the_papers_poles_and_the_paper_pid_preset(cli, tmp_path):
     s, _ = summary(cli, tmp_path, "--controller", "place", "--poles", "-1,-2")
     b = 3 / 5 * 9.81

@@ -88,6 +88,12 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError("--sim-host is the virtual controller's address with --sim; with --robot-ip it "
                           "would be ignored (drop it)")
     _check_mismatch(cfg, args.sim)
+    if cfg.control.controller == "mpc":
+        # Its servo targets assume the simulated actuator (lag, then the tilt's rate clipped); the
+        # live streamer instead slews the sent target at the rate limit before the arm's lag, and
+        # there the mpc oscillates (run --sim: +-10 mm, never within 5 mm). See docs/control.md.
+        raise ConfigError("--controller mpc is for 'urbop sim' only: on the live path (run, run --sim) it "
+                          "oscillates; use lqr")
     out = args.out or default_out("run-sim" if args.sim else "run")
     check_outputs(out, OUTPUTS, args, record=getattr(args, "record", None), command="run")
     out.mkdir(parents=True, exist_ok=True)
