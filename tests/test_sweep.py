@@ -70,10 +70,16 @@ def test_settled_needs_the_whole_last_two_seconds_in_the_band():
     assert not m.settled and m.outcome == "fell_off" and m.settling_time_1cm_s is None
 
 
+# 6 x 4 corners x 30 seeds = 720 trials on one worker: two chunks (512 + 208, the batch twin's
+# largest batch is 512), so the interrupt sent when the first chunk's rows appear always lands
+# while the second runs (the old 72-trial sweep finished before it on a fast machine).
+SWEEP_ARGS = ("--set", "kp=0.15:0.3:6", "--set", "kd=0.3", "--starts", "corners", "--seeds", "30", "--jobs", "1")
+N_TRIALS = 720
+
+
 def _start_sweep(out, *extra):
     env = dict(os.environ, PYTHONPATH=str(SRC))
-    return subprocess.Popen([sys.executable, "-m", "urbop", "sweep", "--set", "kp=0.15:0.3:6", "--set", "kd=0.3",
-                             "--starts", "corners", "--seeds", "3", "--jobs", "2", "--out", str(out), *extra],
+    return subprocess.Popen([sys.executable, "-m", "urbop", "sweep", *SWEEP_ARGS, "--out", str(out), *extra],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -93,17 +99,14 @@ def test_ctrl_c_keeps_finished_trials_and_resume_runs_only_the_rest(cli, tmp_pat
         proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     first = _rows(out / "results.csv")
-    assert 0 < len(first) <= 72
-    if len(first) == 72:
-        pytest.skip("the sweep finished before the interrupt arrived (machine too fast for this test)")
+    assert 0 < len(first) < N_TRIALS, "the sweep finished before the interrupt arrived"
     assert proc.returncode == 130, err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["finished"] == len(first)
-    p = cli("sweep", "--set", "kp=0.15:0.3:6", "--set", "kd=0.3", "--starts", "corners", "--seeds", "3",
-            "--jobs", "2", "--out", str(out), "--resume")
+    p = cli("sweep", *SWEEP_ARGS, "--out", str(out), "--resume")
     assert p.returncode == 0, p.stderr
     rows = _rows(out / "results.csv")
-    assert len(rows) == 72 and sorted(int(r["trial"]) for r in rows) == list(range(72))
+    assert len(rows) == N_TRIALS and sorted(int(r["trial"]) for r in rows) == list(range(N_TRIALS))
     # Rows written before the interrupt are kept as they were.
     assert rows[:len(first)] == first
     assert json.loads((out / "summary.json").read_text())["complete"]
