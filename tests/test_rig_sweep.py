@@ -70,7 +70,7 @@ def _start(out):
     env = dict(os.environ, PYTHONPATH=str(SRC))
     return subprocess.Popen([sys.executable, "-m", "urbop", "sweep", "--rig", "servo-4bar",
                              "--set", "pole1=-1:-3:6", "--set", "pole2=-5", "--scenario", "release,push",
-                             "--seeds", "3", "--jobs", "2", "--out", str(out)],
+                             "--seeds", "3", "--jobs", "1", "--out", str(out)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -87,14 +87,14 @@ def test_ctrl_c_keeps_finished_rig_trials_and_resume_runs_only_the_rest(cli, tmp
         proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     first = _rows(out / "results.csv")
-    assert 0 < len(first) <= 36
-    if len(first) == 36:
-        pytest.skip("the sweep finished before the interrupt arrived (machine too fast for this test)")
+    # One worker, chunks of 8: the interrupt sent when the first chunk's rows appear lands while
+    # the other 28 trials still run.
+    assert 0 < len(first) < 36, "the sweep finished before the interrupt arrived"
     assert proc.returncode == 130, err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["finished"] == len(first)
     args = ["sweep", "--rig", "servo-4bar", "--set", "pole1=-1:-3:6", "--set", "pole2=-5", "--scenario",
-            "release,push", "--seeds", "3", "--jobs", "2", "--out", str(out), "--resume"]
+            "release,push", "--seeds", "3", "--jobs", "1", "--out", str(out), "--resume"]
     # Another grid is another sweep.
     p = cli(*[a if a != "pole2=-5" else "pole2=-6" for a in args])
     assert p.returncode == 2 and "is a different sweep" in p.stderr

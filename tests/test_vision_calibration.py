@@ -20,7 +20,7 @@ from urbop.vision.camera_model import CameraModel
 from urbop.vision.detector import BallDetector, DetectorConfig
 from urbop.sim.source import SyntheticSource, lissajous_path
 
-from conftest import small_camera_overrides
+from conftest import in_ci, small_camera_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 K_TRUE = np.array([[500.0, 0.0, 319.5], [0.0, 505.0, 241.0], [0.0, 0.0, 1.0]])
@@ -386,7 +386,7 @@ FOOTAGE_CLIP = next((p for p in (ROOT.parent / "shared" / "footage", ROOT.parent
                      if p.is_dir()), ROOT.parent / "shared" / "footage") / "giusenso_green_test2.mp4"
 
 
-@pytest.mark.skipif(not FOOTAGE_CLIP.exists(), reason=f"real footage not present at {FOOTAGE_CLIP}")
+@pytest.mark.skipif(not FOOTAGE_CLIP.exists() and not in_ci(), reason=f"real footage not present at {FOOTAGE_CLIP}")
 def test_calibrate_hsv_on_the_real_clip_refuses_a_circle_on_the_background(cli, tmp_path):
     out = tmp_path / "h.toml"
     p = cli("calibrate", "hsv", str(FOOTAGE_CLIP), "--circle", "150,120,30", "--out", str(out), "--no-check")

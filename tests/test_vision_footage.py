@@ -18,11 +18,14 @@ from urbop.vision import footage_sets as fs
 from urbop.vision.calibration import load_hsv
 from urbop.vision.detector import BallDetector, DetectorConfig
 
+from conftest import in_ci
+
 ROOT = Path(__file__).resolve().parents[1]
 CAL = ROOT / "calibration"
 FOOTAGE = next((p for p in (ROOT.parent / "shared" / "footage", ROOT.parents[1] / "shared" / "footage")
                 if p.is_dir()), ROOT.parent / "shared" / "footage")
-pytestmark = pytest.mark.skipif(not (FOOTAGE / fs.CLIP).exists(),
+# In CI (CI=true) the footage is there: missing, these tests fail instead of skipping.
+pytestmark = pytest.mark.skipif(not (FOOTAGE / fs.CLIP).exists() and not in_ci(),
                                 reason=f"REAL FOOTAGE ABSENT at {FOOTAGE}: precision/recall on real pictures not tested")
 
 

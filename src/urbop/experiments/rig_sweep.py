@@ -269,6 +269,10 @@ def run_rig_trial(s: RigTrialSpec) -> tuple[dict, np.ndarray]:
 
     r = simulate_rig(s.spec, controller=s.controller, scenario=s.scenario, start_m=s.start_m,
                      duration_s=s.duration_s, seed=s.seed, steady_window_s=STEADY_WINDOW_S)
+    if r.interrupted:
+        # The rig's loop ends early on Ctrl-C (for `sim --rig`'s record); in a sweep a cut-short
+        # trial is not a result: the interrupt goes on to the sweep, which keeps what finished.
+        raise KeyboardInterrupt
     t, x, y = r.column("t_s"), r.column("ball_x_m"), r.column("ball_y_m")
     t0 = r.t0_s
     sel = t >= t0 - 1e-12
