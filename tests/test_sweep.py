@@ -193,3 +193,30 @@ def test_cli_sweep_applies_the_config_mismatch_on_the_batch_twin(cli, tmp_path):
     assert json.loads((tmp_path / "nominal" / "summary.json").read_text())["mismatch"] == {}
     r0, r1 = _rows(tmp_path / "nominal" / "results.csv")[0], _rows(tmp_path / "mismatch" / "results.csv")[0]
     assert abs(float(r0["iae_m_s"]) - float(r1["iae_m_s"])) > 1e-3
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_a_per_trial_sweep_on_one_worker_is_not_a_finished_trial(cli, tmp_path):
+    """Trials the batch twin cannot take (here a true arm latency of more than a pick-up
+    period) run one by one in the sweep's own process with --jobs 1, in chunks of 4: the
+    simulator's own Ctrl-C handling (for `urbop sim`) must not turn a cut-short trial into a row
+    and go on."""
+    out = tmp_path / "sw"
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    cfg = tmp_path / "late.toml"
+    cfg.write_text("[mismatch]\narm_latency_s = 0.4\n")
+    argv = ("--set", "kp=0.15:0.3:12", "--seeds", "1", "--jobs", "1", "--config", str(cfg))
+    proc = subprocess.Popen([sys.executable, "-m", "urbop", "sweep", *argv, "--out", str(out)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (out / "results.csv").exists() and len(_rows(out / "results.csv")) > 0:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    first = _rows(out / "results.csv")
+    assert 0 < len(first) < 12
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and summary["finished"] == len(first)

@@ -301,6 +301,10 @@ def run_chunk(work: tuple[Sequence[tuple[Any, TrialSpec]], Any]) -> list[tuple[A
         from urbop.sim.closedloop import simulate
 
         r = simulate(trial_config(s.cfg, s), actuator_phase_s=s.phase_s)
+        if r.interrupted:
+            # simulate() ends early on Ctrl-C (for `urbop sim`); in a sweep a cut-short trial is
+            # not a result: the interrupt goes on to the sweep, which keeps what finished.
+            raise KeyboardInterrupt
         sp = (s.cfg.control.setpoint_mm[0] / 1000.0, s.cfg.control.setpoint_mm[1] / 1000.0)
         out.append((i, s, TrialTrace(r.column("t_s"), r.column("ball_x_m"), r.column("ball_y_m"), sp, r.fell_off_at_s)))
     results = []
@@ -309,6 +313,9 @@ def run_chunk(work: tuple[Sequence[tuple[Any, TrialSpec]], Any]) -> list[tuple[A
                           window_s=s.cfg.sim.steady_window_s)
         results.append((i, m.to_dict(), np.stack([tr.t_s, tr.x_m, tr.y_m], axis=1).astype(np.float32)))
     return results
+
+
+PER_TRIAL_CHUNK = 4
 
 
 def chunks(items: Sequence[tuple[Any, TrialSpec]], workers: int, max_chunk: int = 512
@@ -323,9 +330,14 @@ def chunks(items: Sequence[tuple[Any, TrialSpec]], workers: int, max_chunk: int 
         groups.setdefault(batch_key(spec.cfg), []).append((tag, spec))
     out = []
     for group in groups.values():
-        size = max(1, min(max_chunk, math.ceil(len(group) / max(1, workers))))
         cfg = group[0][1].cfg
-        table = measurement_table(cfg) if supported(cfg) is None else None
+        batched = supported(cfg) is None
+        table = measurement_table(cfg) if batched else None
+        # Only the PID is vectorised; other controllers (real per-trial objects, ~0.1 s a trial)
+        # and trials the batch twin cannot take go in small chunks, so that rows reach
+        # results.csv (and Ctrl-C keeps them) as they finish.
+        cap = max_chunk if batched and cfg.control.controller == "pid" else (16 if batched else PER_TRIAL_CHUNK)
+        size = max(1, min(cap, math.ceil(len(group) / max(1, workers))))
         out += [(group[k:k + size], table) for k in range(0, len(group), size)]
     return out
 
