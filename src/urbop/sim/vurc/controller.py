@@ -9,6 +9,7 @@ from the script ports and dashboard commands, and reads the outputs back.
 
 from __future__ import annotations
 
+import heapq
 import math
 import re
 from collections import deque
@@ -121,7 +122,12 @@ class VirtualController:
         self.input_updated: dict[str, float] = {}
         self.owners: dict[str, int] = {}    # input variable -> RTDE connection id that owns it
         self.latency_s = 0.0
-        self.delayed: deque[tuple[float, list[tuple[str, Any]]]] = deque()
+        # RTDE input packages not yet applied: (time due, arrival order, values), a heap. A
+        # package takes effect at the first cycle at or after the time it arrived (plus the
+        # injected latency), as on a controller whose cycle reads its inputs every 2 ms.
+        self.delayed: list[tuple[float, int, list[tuple[str, Any]]]] = []
+        self._input_seq = 0
+        self._last_input_due = -math.inf
         self.programs: list[ProgramRecord] = []
         self.last_spec = None               # ScriptSpec of the last control script received
         self.log: deque[tuple[float, str]] = deque(maxlen=400)
@@ -155,8 +161,9 @@ class VirtualController:
         self.now = now
         self.cycles += 1
         self.counters["cycles"] = self.cycles
-        while self.delayed and self.delayed[0][0] <= now:
-            self._apply_inputs(self.delayed.popleft()[1])
+        delayed = self.delayed
+        while delayed and delayed[0][0] <= now:
+            self._apply_inputs(heapq.heappop(delayed)[2])
         if self.pending_mode is not None and now >= self.pending_mode[0]:
             self.robot_mode = self.pending_mode[1]
             self.pending_mode = None
@@ -197,13 +204,15 @@ class VirtualController:
         for n in [n for n, c in self.owners.items() if c == conn_id]:
             del self.owners[n]
 
-    def receive_inputs(self, values: list[tuple[str, Any]], now: float) -> None:
-        """An RTDE input data package (after the optional injected latency)."""
+    def receive_inputs(self, values: list[tuple[str, Any]], arrival: float) -> None:
+        """An RTDE input data package that arrived at ``arrival`` (the server's monotonic
+        clock): it takes effect in the first cycle at or after ``arrival`` plus the injected
+        latency, never earlier and never in a cycle before one of an earlier package."""
         self.counters["inputs_received"] += 1
-        if self.latency_s > 0.0 or self.delayed:
-            self.delayed.append((now + self.latency_s, values))
-        else:
-            self._apply_inputs(values)
+        self._input_seq += 1
+        due = max(arrival + self.latency_s, self._last_input_due)     # (a latency cut keeps the order)
+        self._last_input_due = due
+        heapq.heappush(self.delayed, (due, self._input_seq, values))
 
     def _apply_inputs(self, values: list[tuple[str, Any]]) -> None:
         now = self.now

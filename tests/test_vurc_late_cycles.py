@@ -1,0 +1,150 @@
+"""A late controller cycle does not make the virtual arm jump (issue 13).
+
+The server runs one cycle every 2 ms on the wall clock; when the process gets no CPU for a
+while it runs the missed cycles at once when it wakes. The servo targets a client streamed in
+the meantime used to be applied all at the first of those cycles: several periods of motion in
+one 8 ms servo step, and the arm's own speed check protective-stopped it ("joint 0 speed 2xx
+deg/s") although no target was ever too fast for the real time between the client's sends.
+Here the server is frozen deterministically (SIGSTOP for 40 ms, again and again) while the real
+ur_rtde client streams servoL at 125 Hz at 44 % of the base joint's speed limit; and once
+more with the machine loaded by two busy processes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+rtde_control = pytest.importorskip("rtde_control")
+import rtde_receive  # noqa: E402
+
+from urbop.sim.vurc import VurcProcess  # noqa: E402
+from urbop.sim.vurc import kinematics as kin  # noqa: E402
+
+from test_vurc_stream import busy_processes  # noqa: E402
+
+PERIOD_S = 0.008                  # the streamer's servo tick (servoL t = 8 ms)
+SPEED_RAD_S = math.radians(80)    # base joint, 44 % of its 180 deg/s limit
+SECONDS = 1.2
+
+
+@pytest.fixture
+def vurc():
+    # a fresh controller per test: a protective stop in one leaves nothing behind for the other
+    with VurcProcess(host="auto") as v:
+        yield v
+
+
+class Freezer(threading.Thread):
+    """Stops the server process for ``freeze_s`` every ``every_s`` (SIGSTOP/SIGCONT by its PID)."""
+
+    def __init__(self, pid: int, freeze_s: float = 0.04, every_s: float = 0.15) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.freeze_s, self.every_s = pid, freeze_s, every_s
+        self.done = threading.Event()
+        self.freezes = 0
+
+    def run(self) -> None:
+        while not self.done.wait(self.every_s):
+            os.kill(self.pid, signal.SIGSTOP)
+            try:
+                time.sleep(self.freeze_s)
+            finally:
+                os.kill(self.pid, signal.SIGCONT)
+            self.freezes += 1
+
+
+def sweep_base_joint(vurc, during=None) -> dict:
+    """Stream servoL (t 8 ms, lookahead 0.03 s, gain 2000: the streamer's move-mode settings)
+    turning the base joint at SPEED_RAD_S, each target from the real time since the start (as
+    urbop's streamer shapes its sends), with ``during`` (a context manager) around the stream."""
+    vurc.faults.home()
+    c = rtde_control.RTDEControlInterface(vurc.host)
+    r = rtde_receive.RTDEReceiveInterface(vurc.host)
+    try:
+        q_home = r.getActualQ()
+        vurc.faults.reset_counters()
+        stops_before = vurc.faults.counters()["protective_stops"]
+        speeds: list[float] = []
+        with during if during is not None else _nothing():
+            t0 = time.monotonic()
+            k = 0
+            while True:
+                now = time.monotonic()
+                elapsed = min(now - t0, SECONDS)
+                q = list(q_home)
+                q[0] += SPEED_RAD_S * elapsed
+                ok = c.servoL(kin.fk(q), 0.0, 0.0, PERIOD_S, 0.03, 2000)
+                assert ok, f"servoL refused at {elapsed:.3f} s: {vurc.faults.state()['safety_mode_name']}"
+                speeds.append(abs(r.getActualQd()[0]))
+                if elapsed >= SECONDS:
+                    break
+                k += 1
+                time.sleep(max(0.0, t0 + k * PERIOD_S - time.monotonic()))
+        time.sleep(0.15)                         # settle on the last target (lookahead 0.03 s)
+        st = vurc.faults.state()
+        counters = vurc.faults.counters()
+        final_q0 = r.getActualQ()[0]
+        c.servoStop(4.0)
+        return {"state": st, "counters": counters, "stops": counters["protective_stops"] - stops_before,
+                "q_error": final_q0 - (q_home[0] + SPEED_RAD_S * SECONDS), "speeds": speeds,
+                "log": [e for e in vurc.faults.log() if "Protective" in e[1]]}
+    finally:
+        c.stopScript()
+        c.disconnect()
+        r.disconnect()
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+class _frozen:
+    def __init__(self, pid: int) -> None:
+        self.freezer = Freezer(pid)
+
+    def __enter__(self):
+        self.freezer.start()
+        return self.freezer
+
+    def __exit__(self, *exc):
+        self.freezer.done.set()
+        self.freezer.join(2.0)
+        return False
+
+
+def check(res: dict, what: str) -> None:
+    assert res["stops"] == 0, f"{what}: the arm protective-stopped on its own: {res['log']}"
+    assert res["state"]["safety_mode_name"] == "NORMAL" and res["state"]["runtime_state_name"] == "PLAYING", what
+    # the catch-up followed the stream: the arm ends where the last target is
+    assert abs(res["q_error"]) < math.radians(0.5), f"{what}: base joint {math.degrees(res['q_error']):.2f} deg off"
+    # and it never ran away: at most twice the commanded speed (the script's servo thread takes
+    # the newest target once per servoj time t, so a target that arrives while the previous
+    # servoj still runs is overtaken by the next one: two steps in one t, on a real arm too)
+    assert max(res["speeds"]) < 2.0 * SPEED_RAD_S, f"{what}: {math.degrees(max(res['speeds'])):.0f} deg/s"
+
+
+def test_a_frozen_controller_catches_up_without_a_jump(vurc):
+    freeze = _frozen(vurc.pid)
+    res = sweep_base_joint(vurc, freeze)
+    # the freezes happened and the server saw them as late cycles
+    assert freeze.freezer.freezes >= 5
+    assert res["counters"]["max_cycle_lateness_s"] >= 0.03 and res["counters"]["overruns"] >= 5 * 15, res["counters"]
+    check(res, f"server frozen 40 ms every 150 ms ({freeze.freezer.freezes} times)")
+
+
+def test_servol_with_two_busy_processes_does_not_protective_stop(vurc):
+    with busy_processes(2):
+        load = os.getloadavg()[0]
+        res = sweep_base_joint(vurc)
+    check(res, f"two busy processes (load {load:.1f}, worst cycle lateness "
+               f"{1e3 * res['counters']['max_cycle_lateness_s']:.1f} ms)")
