@@ -61,28 +61,30 @@ class Freezer(threading.Thread):
 
 def sweep_base_joint(vurc, during=None) -> dict:
     """Stream servoL (t 8 ms, lookahead 0.03 s, gain 2000: the streamer's move-mode settings)
-    turning the base joint at SPEED_RAD_S, each target from the real time since the start (as
-    urbop's streamer shapes its sends), with ``during`` (a context manager) around the stream."""
+    turning the base joint at SPEED_RAD_S for SECONDS, with ``during`` (a context manager)
+    around the stream. Each step is shaped as urbop's streamer shapes its sends: over the real
+    time since the previous send, never more than one period (a late send of this client falls
+    behind instead of jumping)."""
     vurc.faults.home()
     c = rtde_control.RTDEControlInterface(vurc.host)
     r = rtde_receive.RTDEReceiveInterface(vurc.host)
     try:
-        q_home = r.getActualQ()
+        q = r.getActualQ()
         vurc.faults.reset_counters()
         stops_before = vurc.faults.counters()["protective_stops"]
         speeds: list[float] = []
         with during if during is not None else _nothing():
-            t0 = time.monotonic()
+            t0 = last = time.monotonic()
             k = 0
             while True:
                 now = time.monotonic()
-                elapsed = min(now - t0, SECONDS)
-                q = list(q_home)
-                q[0] += SPEED_RAD_S * elapsed
+                q[0] += SPEED_RAD_S * min(PERIOD_S, now - last)
+                last = now
                 ok = c.servoL(kin.fk(q), 0.0, 0.0, PERIOD_S, 0.03, 2000)
-                assert ok, f"servoL refused at {elapsed:.3f} s: {vurc.faults.state()['safety_mode_name']}"
+                assert ok, (f"servoL refused at {now - t0:.3f} s: {vurc.faults.state()['safety_mode_name']}",
+                            [e[1] for e in vurc.faults.log()][-3:], vurc.faults.counters())
                 speeds.append(abs(r.getActualQd()[0]))
-                if elapsed >= SECONDS:
+                if now - t0 >= SECONDS:
                     break
                 k += 1
                 time.sleep(max(0.0, t0 + k * PERIOD_S - time.monotonic()))
@@ -92,7 +94,7 @@ def sweep_base_joint(vurc, during=None) -> dict:
         final_q0 = r.getActualQ()[0]
         c.servoStop(4.0)
         return {"state": st, "counters": counters, "stops": counters["protective_stops"] - stops_before,
-                "q_error": final_q0 - (q_home[0] + SPEED_RAD_S * SECONDS), "speeds": speeds,
+                "q_error": final_q0 - q[0], "speeds": speeds,
                 "log": [e for e in vurc.faults.log() if "Protective" in e[1]]}
     finally:
         c.stopScript()
@@ -125,7 +127,7 @@ class _frozen:
 def check(res: dict, what: str) -> None:
     assert res["stops"] == 0, f"{what}: the arm protective-stopped on its own: {res['log']}"
     assert res["state"]["safety_mode_name"] == "NORMAL" and res["state"]["runtime_state_name"] == "PLAYING", what
-    # the catch-up followed the stream: the arm ends where the last target is
+    # the catch-up followed the stream: the arm ends where the last target was
     assert abs(res["q_error"]) < math.radians(0.5), f"{what}: base joint {math.degrees(res['q_error']):.2f} deg off"
     # and it never ran away: at most twice the commanded speed (the script's servo thread takes
     # the newest target once per servoj time t, so a target that arrives while the previous
@@ -148,3 +150,40 @@ def test_servol_with_two_busy_processes_does_not_protective_stop(vurc):
         res = sweep_base_joint(vurc)
     check(res, f"two busy processes (load {load:.1f}, worst cycle lateness "
                f"{1e3 * res['counters']['max_cycle_lateness_s']:.1f} ms)")
+
+
+def test_the_watchdog_counts_the_kicks_sent_while_the_controller_was_frozen(vurc):
+    """RTDE watchdog at 2 Hz (urbop's default), kicked at 125 Hz throughout; the server frozen
+    once for 0.7 s (beyond the 0.5 s a late wake catches up on). The kicks that arrived while it
+    was frozen used to take effect at the cycle before the freeze, so the catch-up saw the
+    register unwritten for over 0.5 s and the watchdog stopped the program under a client that
+    never stopped kicking ("refused servoL: its control program is not running")."""
+    c = rtde_control.RTDEControlInterface(vurc.host)
+    try:
+        assert c.setWatchdog(2.0)
+        t0 = time.monotonic()
+        k = 0
+        frozen = False
+        while time.monotonic() - t0 < 2.0:
+            if not frozen and time.monotonic() - t0 > 0.5:
+                frozen = True
+                threading.Thread(target=_freeze_once, args=(vurc.pid, 0.7), daemon=True).start()
+            assert c.kickWatchdog(), [e[1] for e in vurc.faults.log()][-4:]
+            k += 1
+            time.sleep(max(0.0, t0 + k * PERIOD_S - time.monotonic()))
+        counters = vurc.faults.counters()
+        log = [e[1] for e in vurc.faults.log()]
+        assert counters["max_cycle_lateness_s"] >= 0.6, counters
+        assert not [e for e in log if "watchdog" in e], log[-6:]
+        assert c.isProgramRunning() and vurc.faults.state()["runtime_state_name"] == "PLAYING", log[-6:]
+    finally:
+        c.stopScript()
+        c.disconnect()
+
+
+def _freeze_once(pid: int, seconds: float) -> None:
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
