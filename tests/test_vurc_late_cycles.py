@@ -187,3 +187,38 @@ def _freeze_once(pid: int, seconds: float) -> None:
         time.sleep(seconds)
     finally:
         os.kill(pid, signal.SIGCONT)
+
+
+def test_the_inputs_of_a_late_wake_are_spread_in_order_over_its_cycles():
+    """The timing rule itself, in-process (no sockets read): a wake on time applies what it
+    read at the next cycle; a late one spreads each connection's packages evenly, in order,
+    over the cycles about to run, the last in the last, and no package before an earlier one."""
+    from urbop.sim.vurc.controller import VurcOptions
+    from urbop.sim.vurc.launcher import free_host
+    from urbop.sim.vurc.server import Server
+
+    server = Server(VurcOptions(host=free_host()))
+    try:
+        ctrl = server.ctrl
+        dt = ctrl.dt
+        applied: list[tuple[int, int]] = []        # (cycle, value written)
+        # on time: one cycle due, both packages at it
+        server.inbox = [(1, [("input_int_register_30", 1)]), (1, [("input_int_register_30", 2)])]
+        server._time_inputs(read_at=1.0005, next_tick=1.002, n=1)
+        ctrl.cycle(1.002)
+        assert ctrl.in_int[30] == 2 and not ctrl.delayed
+        # late: 10 cycles due, connection 1 sent 5 packages, connection 2 one
+        server.inbox = [(1, [("input_int_register_30", v)]) for v in range(10, 15)]
+        server.inbox.insert(2, (2, [("input_int_register_31", 99)]))
+        server._time_inputs(read_at=1.03, next_tick=1.004, n=10)
+        for k in range(10):
+            ctrl.cycle(1.004 + k * dt)
+            applied.append((k, ctrl.in_int[30]))
+            if k < 9:
+                assert ctrl.in_int[31] != 99          # connection 2's only package: the last cycle
+        assert ctrl.in_int[31] == 99 and not ctrl.delayed
+        # two cycles apart each, in order, the last in the last cycle
+        first_seen = {v: min(k for k, w in applied if w == v) for v in range(10, 15)}
+        assert [first_seen[v] for v in range(10, 15)] == [1, 3, 5, 7, 9], applied
+    finally:
+        server.close()
