@@ -143,6 +143,7 @@ class VirtualController:
             # packages never sent because a newer one was due by then (UR's RTDE guide: a
             # controller short of time skips output packages and sends the most recent)
             "late_packages": 0, "skipped_packages": 0, "oversized_inputs": 0,
+            "max_gc_pause_s": 0.0,     # the server's longest garbage collection (a pause of its loop)
         }
 
     # -- time -----------------------------------------------------------------------------

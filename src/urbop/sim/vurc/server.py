@@ -444,6 +444,7 @@ class Server:
         # RTDE input packages (connection id, values) and programs from the script ports.
         self.inbox: list[tuple[int, list]] = []
         self.program_inbox: list[tuple[str, str, str, int]] = []
+        self._gc_started: float | None = None
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
         kinds += [(p, ScriptConn) for p in SCRIPT_PORTS]
@@ -517,6 +518,7 @@ class Server:
         self.running = True
         gc.collect()
         gc.freeze()              # the long-lived objects stay out of later collections
+        gc.callbacks.append(self._gc_timer)    # the longest collection, a pause of this loop
         if self.out is not None:
             o = self.options
             self.out.write(f"urbop vurc: UR3e virtual controller, PolyScope {o.version_text}, on {self.host}: "
@@ -597,6 +599,15 @@ class Server:
                     c.sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
                 except OSError:
                     pass
+
+    def _gc_timer(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_started = time.perf_counter()
+        elif self._gc_started is not None:
+            pause = time.perf_counter() - self._gc_started
+            self._gc_started = None
+            if pause > self.ctrl.counters["max_gc_pause_s"]:
+                self.ctrl.counters["max_gc_pause_s"] = pause
 
     def _handle(self, events) -> None:
         for key, mask in events:
@@ -705,7 +716,7 @@ class Server:
             # the largest gap ending after this point counts (a stream that is stalled now
             # still shows its gap when it resumes)
             for k in ("max_data_gap_s", "overruns", "max_cycle_lateness_s", "late_packages",
-                      "skipped_packages", "oversized_inputs"):
+                      "skipped_packages", "oversized_inputs", "max_gc_pause_s"):
                 ctrl.counters[k] = 0
             return {"ok": True}
         if cmd == "protective_stop":
