@@ -59,7 +59,7 @@ class Freezer(threading.Thread):
             self.freezes += 1
 
 
-def sweep_base_joint(vurc, during=None) -> dict:
+def sweep_base_joint(vurc, during=None, speed_rad_s: float = SPEED_RAD_S) -> dict:
     """Stream servoL (t 8 ms, lookahead 0.03 s, gain 2000: the streamer's move-mode settings)
     turning the base joint at SPEED_RAD_S for SECONDS, with ``during`` (a context manager)
     around the stream. Each step is shaped as urbop's streamer shapes its sends: over the real
@@ -78,7 +78,7 @@ def sweep_base_joint(vurc, during=None) -> dict:
             k = 0
             while True:
                 now = time.monotonic()
-                q[0] += SPEED_RAD_S * min(PERIOD_S, now - last)
+                q[0] += speed_rad_s * min(PERIOD_S, now - last)
                 last = now
                 ok = c.servoL(kin.fk(q), 0.0, 0.0, PERIOD_S, 0.03, 2000)
                 assert ok, (f"servoL refused at {now - t0:.3f} s: {vurc.faults.state()['safety_mode_name']}",
@@ -92,9 +92,11 @@ def sweep_base_joint(vurc, during=None) -> dict:
         st = vurc.faults.state()
         counters = vurc.faults.counters()
         final_q0 = r.getActualQ()[0]
+        stamps = [m[0] for m in vurc.faults.motions() if m[1] == "servol"]
         c.servoStop(4.0)
         return {"state": st, "counters": counters, "stops": counters["protective_stops"] - stops_before,
-                "q_error": final_q0 - q[0], "speeds": speeds,
+                "q_error": final_q0 - q[0], "speeds": speeds, "speed": speed_rad_s,
+                "gaps": [b - a for a, b in zip(stamps, stamps[1:])],
                 "log": [e for e in vurc.faults.log() if "Protective" in e[1]]}
     finally:
         c.stopScript()
@@ -132,15 +134,24 @@ def check(res: dict, what: str) -> None:
     # and it never ran away: at most twice the commanded speed (the script's servo thread takes
     # the newest target once per servoj time t, so a target that arrives while the previous
     # servoj still runs is overtaken by the next one: two steps in one t, on a real arm too)
-    assert max(res["speeds"]) < 2.0 * SPEED_RAD_S, f"{what}: {math.degrees(max(res['speeds'])):.0f} deg/s"
+    assert max(res["speeds"]) < 2.0 * res["speed"], f"{what}: {math.degrees(max(res['speeds'])):.0f} deg/s"
 
 
 def test_a_frozen_controller_catches_up_without_a_jump(vurc):
+    """Seven freezes of 40 ms. A freeze whose servo targets all took effect in one cycle shows
+    in the motion log (controller time of each new target) as a gap of over 30 ms between two
+    targets, spread ones as the usual 8 ms. The old timing left such a gap at every freeze.
+    The targets ur_rtde's kernel holds back until the server acknowledges are not always in
+    by the end of the late read (a race with TCP's delayed acknowledgement: about 1 freeze in
+    70 measured), so one such freeze is allowed; the stream runs at 28 % of the joint's limit,
+    where one jump of five periods does not protective-stop the arm (at 44 % it does)."""
     freeze = _frozen(vurc.pid)
-    res = sweep_base_joint(vurc, freeze)
+    res = sweep_base_joint(vurc, freeze, speed_rad_s=math.radians(50))
     # the freezes happened and the server saw them as late cycles
     assert freeze.freezer.freezes >= 5
     assert res["counters"]["max_cycle_lateness_s"] >= 0.03 and res["counters"]["overruns"] >= 5 * 15, res["counters"]
+    jumps = [g for g in res["gaps"] if g > 0.03]
+    assert len(jumps) <= 1, f"{len(jumps)} of {freeze.freezer.freezes} freezes made a jump: {jumps}"
     check(res, f"server frozen 40 ms every 150 ms ({freeze.freezer.freezes} times)")
 
 

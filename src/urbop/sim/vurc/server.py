@@ -41,9 +41,10 @@ RTDE_SNDBUF = 256 * 1024
 # A late wake-up runs the missed cycles, at most this many (0.5 s); beyond that the missed
 # cycles are dropped and the controller's timestamp falls behind the wall clock by as much.
 MAX_CATCH_UP_CYCLES = 250
-# After a late wake the sockets are read until quiet for LATE_QUIET_S, at most LATE_READ_S.
-LATE_QUIET_S = 0.0003
-LATE_READ_S = 0.002
+# After a late wake the sockets are read until quiet for LATE_QUIET_S, at most LATE_READ_S
+# (the packages ur_rtde's kernel releases once acknowledged follow within about a millisecond).
+LATE_QUIET_S = 0.002
+LATE_READ_S = 0.005
 TCP_QUICKACK = getattr(socket, "TCP_QUICKACK", 12)
 
 
@@ -313,6 +314,12 @@ class RtdeConn(Conn):
             k += n
         # timed by the loop once it has read everything of this wake (Server._time_inputs)
         self.server.inbox.append((self.id, values))
+
+    def quickack(self) -> None:
+        try:
+            self.sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
+        except OSError:
+            pass
 
     def on_closed(self) -> None:
         self.server.ctrl.release_inputs(self.id)
@@ -595,10 +602,7 @@ class Server:
         next data package out: the client's kernel then releases what Nagle held back."""
         for c in self.conns:
             if c.kind == "rtde" and not c.closed:
-                try:
-                    c.sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
-                except OSError:
-                    pass
+                c.quickack()
 
     def _gc_timer(self, phase: str, info: dict) -> None:
         if phase == "start":
@@ -671,6 +675,7 @@ class Server:
             if msgs:
                 for m in msgs:
                     conn.send(m)
+            sent = False
             for r in conn.outputs:
                 if cycles < r.next_due - 1e-9:
                     continue
@@ -695,6 +700,15 @@ class Server:
                         counters["max_data_gap_s"] = gap
                 r.last_sent = now
                 r.next_due += r.period_cycles
+                sent = True
+            if sent and conn.inputs:
+                # Sending puts the connection back into delayed-ACK ("ping-pong") mode;
+                # TCP_QUICKACK takes it out again, so that what the client writes while this
+                # process has no CPU is acknowledged by the kernel and Nagle's algorithm does
+                # not hold the rest back until the next wake (see _read_late). Measured with
+                # tests/test_vurc_late_cycles.py's freezes: without it the catch-up missed the
+                # held-back servo targets in 3 of 10 runs, with it in 2 of about 50.
+                conn.quickack()
 
     # -- the fault side channel ----------------------------------------------------------
     def fault(self, req: dict) -> dict:
