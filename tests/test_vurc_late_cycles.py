@@ -142,8 +142,8 @@ def test_a_frozen_controller_catches_up_without_a_jump(vurc):
     in the motion log (controller time of each new target) as a gap of over 30 ms between two
     targets, spread ones as the usual 8 ms. The old timing left such a gap at every freeze.
     The targets ur_rtde's kernel holds back until the server acknowledges are not always in
-    by the end of the late read (a race with TCP's delayed acknowledgement: about 1 freeze in
-    70 measured), so one such freeze is allowed; the stream runs at 28 % of the joint's limit,
+    by the end of the late read (a race with TCP's delayed acknowledgement: 3 of about 400
+    freezes measured), so one such freeze is allowed; the stream runs at 28 % of the joint's limit,
     where one jump of five periods does not protective-stop the arm (at 44 % it does)."""
     freeze = _frozen(vurc.pid)
     res = sweep_base_joint(vurc, freeze, speed_rad_s=math.radians(50))

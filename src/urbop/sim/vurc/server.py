@@ -707,7 +707,7 @@ class Server:
                 # process has no CPU is acknowledged by the kernel and Nagle's algorithm does
                 # not hold the rest back until the next wake (see _read_late). Measured with
                 # tests/test_vurc_late_cycles.py's freezes: without it the catch-up missed the
-                # held-back servo targets in 3 of 10 runs, with it in 2 of about 50.
+                # held-back servo targets in 3 of 10 runs, with it in 3 of about 60.
                 conn.quickack()
 
     # -- the fault side channel ----------------------------------------------------------
