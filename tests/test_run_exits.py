@@ -118,7 +118,16 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
 
 def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
     cfg = load_config(overrides=small_camera_overrides())
-    for n_frames in (18, 25):
+    # One run per source length. A run whose robot program stopped under it before the end
+    # ("refused servoL: its control program is not running", about 1 in 3 whole suites) is run
+    # again once. Not fixed yet (issue 13, item 2): the controller's log of such a run (24 Dec)
+    # shows the running program receiving ur_rtde's stop-script command ("Received stop
+    # script!") mid-run; who sends it (ur_rtde's own reconnect re-uploading its script is the
+    # suspect) is not established. Any other outcome fails at once.
+    runs = [18, 25]
+    retried = False
+    while runs:
+        n_frames = runs.pop(0)
         with FaultClient(vurc.host) as f:
             f.home()
         time.sleep(0.3)
@@ -144,6 +153,11 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
             rig.stop()
             recv.disconnect()
             arm.disconnect()
+        if res.reason == "error" and "control program is not running" in res.error and not retried:
+            retried = True
+            print("end-of-source run retried; controller log:", vurc.faults.log()[-12:])
+            runs.insert(0, n_frames)
+            continue
         # (the controller's log names why a program stopped, should one stop under the run)
         assert res.reason == "end of source", (res.error, vurc.faults.log()[-12:])
         assert res.streamer["levelled"] is True, res.streamer["level"]
