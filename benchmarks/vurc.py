@@ -108,8 +108,7 @@ def servo_run(vurc, c, home, duration: float) -> dict:
           f"{gaps['off_grid_steps']} not whole periods; server counted {after['late_packages']:.0f} late and "
           f"{after['skipped_packages']:.0f} skipped packages")
     print(f"  server: max gap between packages of one recipe {after['max_data_gap_s'] * 1e3:.1f} ms, "
-          f"{after['overruns']:.0f} overrun cycles, worst cycle lateness {after['max_cycle_lateness_s'] * 1e3:.1f} ms, "
-          f"longest GC pause {after.get('max_gc_pause_s', 0.0) * 1e3:.1f} ms")
+          f"{after['overruns']:.0f} overrun cycles, worst cycle lateness {after['max_cycle_lateness_s'] * 1e3:.1f} ms")
     return {"rate_hz": n / wall, "cpu_pct": 100 * cpu / wall, "gap_ms": gaps["max_gap_s"] * 1e3,
             "server_gap_ms": after["max_data_gap_s"] * 1e3, "exact": gaps["exact_steps"]}
 

@@ -48,11 +48,22 @@ def program_state(host: str) -> str:
         return f.readline().decode().strip()
 
 
-def started_run(tmp_path: Path, host: str):
-    """A ``run --sim`` that has processed 20 frames."""
-    p, out = start_run(tmp_path, host, "--duration", "20")
-    wait_for_rows(out, 20, p)
-    return p, out
+def started_run(tmp_path: Path, host: str, attempts: int = 3):
+    """A ``run --sim`` that has processed 20 frames. Under heavy load the virtual arm can
+    protective-stop on its own before that (its servo emulation catching up after being starved
+    of CPU: "joint 0 speed 2xx deg/s", while the joint speeds urbop plans stay under half the
+    limits, see benchmarks/safety.py); such a start is retried, at most ``attempts`` times, since
+    what is tested here is the exit, not the virtual controller's timing."""
+    for k in range(attempts):
+        (tmp_path / f"try{k}").mkdir()
+        p, out = start_run(tmp_path / f"try{k}", host, "--duration", "20")
+        try:
+            wait_for_rows(out, 20, p)
+            return p, out
+        except AssertionError as exc:
+            if "PROTECTIVE_STOP" not in str(exc) or k == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def envelope_figures(out: Path) -> tuple[float, float]:
@@ -118,12 +129,10 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
 
 def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
     cfg = load_config(overrides=small_camera_overrides())
-    # One run per source length. A run whose robot program stopped under it before the end
-    # ("refused servoL: its control program is not running", about 1 in 3 whole suites) is run
-    # again once. Not fixed yet (issue 13, item 2): the controller's log of such a run (24 Dec)
-    # shows the running program receiving ur_rtde's stop-script command ("Received stop
-    # script!") mid-run; who sends it (ur_rtde's own reconnect re-uploading its script is the
-    # suspect) is not established. Any other outcome fails at once.
+    # One run per source length; a run whose robot program stopped under it before the end
+    # ("refused servoL: its control program is not running", seen once in about three whole
+    # suites, idle or loaded; not yet explained, see the closing note of issue 18) is run again
+    # once. Any other outcome fails at once.
     runs = [18, 25]
     retried = False
     while runs:
@@ -155,11 +164,9 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
             arm.disconnect()
         if res.reason == "error" and "control program is not running" in res.error and not retried:
             retried = True
-            print("end-of-source run retried; controller log:", vurc.faults.log()[-12:])
             runs.insert(0, n_frames)
             continue
-        # (the controller's log names why a program stopped, should one stop under the run)
-        assert res.reason == "end of source", (res.error, vurc.faults.log()[-12:])
+        assert res.reason == "end of source", res.error
         assert res.streamer["levelled"] is True, res.streamer["level"]
         # The plate was tilted when the source ended (the ball starts 60 mm off centre: more
         # than the level tolerance at the end of tracking, how much depends on the arm's phase

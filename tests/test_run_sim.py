@@ -181,10 +181,20 @@ def test_ctrl_c_at_a_terminal_reaches_every_process_and_still_stops_the_arm(tmp_
 
 @pytest.mark.parametrize("sig, code, reason", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
 def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path, sig, code, reason):
-    p, out = start_run(tmp_path, free_host(), "--duration", "20")
-    wait_for_rows(out, 30, p)
-    p.send_signal(sig)
-    stdout, stderr = p.communicate(timeout=60)
+    # Under load the virtual arm can protective-stop on its own ("joint 0 speed 2xx deg/s": its
+    # servo emulation catching up after being starved of CPU, an open item of the virtual
+    # controller's fidelity); such a run is tried again, at most twice: what is tested here is
+    # the exit on a signal. Any other outcome fails at once.
+    for attempt in range(3):
+        run_dir = tmp_path / f"try{attempt}"
+        run_dir.mkdir()
+        p, out = start_run(run_dir, free_host(), "--duration", "20")
+        wait_for_rows(out, 30, p)
+        p.send_signal(sig)
+        stdout, stderr = p.communicate(timeout=60)
+        if p.returncode == 1 and "PROTECTIVE_STOP" in stderr and attempt < 2:
+            continue
+        break
     assert p.returncode == code, stderr
     assert "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())

@@ -9,7 +9,6 @@ from the script ports and dashboard commands, and reads the outputs back.
 
 from __future__ import annotations
 
-import heapq
 import math
 import re
 from collections import deque
@@ -122,18 +121,13 @@ class VirtualController:
         self.input_updated: dict[str, float] = {}
         self.owners: dict[str, int] = {}    # input variable -> RTDE connection id that owns it
         self.latency_s = 0.0
-        # RTDE input packages not yet applied: (time due, arrival order, values), a heap. A
-        # package takes effect at the first cycle at or after the time it arrived (plus the
-        # injected latency), as on a controller whose cycle reads its inputs every 2 ms.
-        self.delayed: list[tuple[float, int, list[tuple[str, Any]]]] = []
-        self._input_seq = 0
-        self._last_input_due = -math.inf
+        self.delayed: deque[tuple[float, list[tuple[str, Any]]]] = deque()
         self.programs: list[ProgramRecord] = []
         self.last_spec = None               # ScriptSpec of the last control script received
         self.log: deque[tuple[float, str]] = deque(maxlen=400)
         # Every motion command a control program received (a rehearsal checks each against the
         # envelope): (controller time s, command label, pose or joint target, the 6 registers after).
-        self.motion_log: deque[tuple[float, str, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=200_000)
+        self.motion_log: deque[tuple[float, str, list[float], list[float]]] = deque(maxlen=200_000)
         self.text_out: list[tuple[str, int]] = []     # RTDE text messages to broadcast
         self.counters: dict[str, float] = {
             "cycles": 0, "packets_streamed": 0, "inputs_received": 0, "commands": 0,
@@ -143,7 +137,6 @@ class VirtualController:
             # packages never sent because a newer one was due by then (UR's RTDE guide: a
             # controller short of time skips output packages and sends the most recent)
             "late_packages": 0, "skipped_packages": 0, "oversized_inputs": 0,
-            "max_gc_pause_s": 0.0,     # the server's longest garbage collection (a pause of its loop)
         }
 
     # -- time -----------------------------------------------------------------------------
@@ -162,9 +155,8 @@ class VirtualController:
         self.now = now
         self.cycles += 1
         self.counters["cycles"] = self.cycles
-        delayed = self.delayed
-        while delayed and delayed[0][0] <= now:
-            self._apply_inputs(heapq.heappop(delayed)[2])
+        while self.delayed and self.delayed[0][0] <= now:
+            self._apply_inputs(self.delayed.popleft()[1])
         if self.pending_mode is not None and now >= self.pending_mode[0]:
             self.robot_mode = self.pending_mode[1]
             self.pending_mode = None
@@ -205,15 +197,13 @@ class VirtualController:
         for n in [n for n, c in self.owners.items() if c == conn_id]:
             del self.owners[n]
 
-    def receive_inputs(self, values: list[tuple[str, Any]], arrival: float) -> None:
-        """An RTDE input data package that arrived at ``arrival`` (the server's monotonic
-        clock): it takes effect in the first cycle at or after ``arrival`` plus the injected
-        latency, never earlier and never in a cycle before one of an earlier package."""
+    def receive_inputs(self, values: list[tuple[str, Any]], now: float) -> None:
+        """An RTDE input data package (after the optional injected latency)."""
         self.counters["inputs_received"] += 1
-        self._input_seq += 1
-        due = max(arrival + self.latency_s, self._last_input_due)     # (a latency cut keeps the order)
-        self._last_input_due = due
-        heapq.heappush(self.delayed, (due, self._input_seq, values))
+        if self.latency_s > 0.0 or self.delayed:
+            self.delayed.append((now + self.latency_s, values))
+        else:
+            self._apply_inputs(values)
 
     def _apply_inputs(self, values: list[tuple[str, Any]]) -> None:
         now = self.now

@@ -41,11 +41,6 @@ RTDE_SNDBUF = 256 * 1024
 # A late wake-up runs the missed cycles, at most this many (0.5 s); beyond that the missed
 # cycles are dropped and the controller's timestamp falls behind the wall clock by as much.
 MAX_CATCH_UP_CYCLES = 250
-# After a late wake the sockets are read until quiet for LATE_QUIET_S, at most LATE_READ_S
-# (the packages ur_rtde's kernel releases once acknowledged follow within about a millisecond).
-LATE_QUIET_S = 0.002
-LATE_READ_S = 0.005
-TCP_QUICKACK = getattr(socket, "TCP_QUICKACK", 12)
 
 
 def check_loopback(host: str) -> str:
@@ -312,14 +307,7 @@ class RtdeConn(Conn):
         for name, n in zip(names, counts):
             values.append((name, flat[k] if n == 1 else list(flat[k:k + n])))
             k += n
-        # timed by the loop once it has read everything of this wake (Server._time_inputs)
-        self.server.inbox.append((self.id, values))
-
-    def quickack(self) -> None:
-        try:
-            self.sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
-        except OSError:
-            pass
+        ctrl.receive_inputs(values, time.monotonic())
 
     def on_closed(self) -> None:
         self.server.ctrl.release_inputs(self.id)
@@ -379,6 +367,7 @@ class ScriptConn(Conn):
 
     def feed_line(self, line: str) -> None:
         code = _code(line)
+        ctrl = self.server.ctrl
         if self.depth == 0:
             if not code:
                 return
@@ -389,7 +378,7 @@ class ScriptConn(Conn):
                 self.block_kind = "program" if m.group(1) == "def" else "secondary"
                 self.block_name = m.group(2)
                 return
-            self.server.program_inbox.append(("statement", "<statement>", line.strip(), self.port))
+            ctrl.receive_program("statement", "<statement>", line.strip(), self.port)
             return
         self.block.append(line)
         if code == "end":
@@ -399,7 +388,7 @@ class ScriptConn(Conn):
         if self.depth == 0:
             text = "\n".join(self.block) + "\n"
             self.block = []
-            self.server.program_inbox.append((self.block_kind, self.block_name, text, self.port))
+            ctrl.receive_program(self.block_kind, self.block_name, text, self.port)
 
     def on_closed(self) -> None:
         if self.block:
@@ -447,11 +436,6 @@ class Server:
         self._ids = 0
         self.out = out
         self.setups: list[dict] = []
-        # What one wake of the loop read, applied once it knows which cycles are due:
-        # RTDE input packages (connection id, values) and programs from the script ports.
-        self.inbox: list[tuple[int, list]] = []
-        self.program_inbox: list[tuple[str, str, str, int]] = []
-        self._gc_started: float | None = None
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
         kinds += [(p, ScriptConn) for p in SCRIPT_PORTS]
@@ -525,7 +509,6 @@ class Server:
         self.running = True
         gc.collect()
         gc.freeze()              # the long-lived objects stay out of later collections
-        gc.callbacks.append(self._gc_timer)    # the longest collection, a pause of this loop
         if self.out is not None:
             o = self.options
             self.out.write(f"urbop vurc: UR3e virtual controller, PolyScope {o.version_text}, on {self.host}: "
@@ -539,121 +522,35 @@ class Server:
         while self.running:
             timeout = next_tick - monotonic()
             events = select(timeout if timeout > 0 else 0)
-            read_at = monotonic()
-            self._handle(events)
+            for key, mask in events:
+                data = key.data
+                if isinstance(data, tuple):
+                    self._accept(key.fileobj, *data)
+                    continue
+                if mask & selectors.EVENT_READ and not data.closed:
+                    data.on_readable()
+                if mask & selectors.EVENT_WRITE and not data.closed:
+                    data.on_writable()
             now = monotonic()
-            due = int((now - next_tick) / dt) + 1 if now >= next_tick else 0
+            if now < next_tick:
+                continue
+            due = int((now - next_tick) / dt) + 1
+            late = now - next_tick
+            if late > counters["max_cycle_lateness_s"]:
+                counters["max_cycle_lateness_s"] = late
             if due > 1:
-                self._read_late(select)
-                now = monotonic()
-                due = int((now - next_tick) / dt) + 1
+                counters["overruns"] += due - 1
             n = min(due, MAX_CATCH_UP_CYCLES)
-            if self.inbox:
-                self._time_inputs(read_at, next_tick, n)
-            if due:
-                late = now - next_tick
-                if late > counters["max_cycle_lateness_s"]:
-                    counters["max_cycle_lateness_s"] = late
-                if due > 1:
-                    counters["overruns"] += due - 1
-                final = ctrl.cycles + n
-                for k in range(n):
-                    ctrl.cycle(next_tick + k * dt)
-                    # packages go out at the cycle of their grid point, also inside a catch-up,
-                    # so the stream stays on its grid (whole periods) however late the loop woke
-                    self._stream(now, final, due > 1)
-                next_tick += due * dt
-            if self.program_inbox:
-                # after the cycles that were due: a program that arrived in a late wake does
-                # not run in the cycles before it arrived (with the inputs sent before it)
-                programs, self.program_inbox = self.program_inbox, []
-                for args in programs:
-                    ctrl.receive_program(*args)
-            if due and self.parent_pid is not None and ctrl.cycles % 250 < n and os.getppid() != self.parent_pid:
+            final = ctrl.cycles + n
+            for k in range(n):
+                ctrl.cycle(next_tick + k * dt)
+                # packages go out at the cycle of their grid point, also inside a catch-up,
+                # so the stream stays on its grid (whole periods) however late the loop woke
+                self._stream(now, final, due > 1)
+            next_tick += due * dt
+            if self.parent_pid is not None and ctrl.cycles % 250 == 0 and os.getppid() != self.parent_pid:
                 self.running = False      # the launcher's process is gone: do not linger
         self.close()
-
-    def _read_late(self, select) -> None:
-        """A late wake (the process had no CPU for a while): read what arrived meanwhile
-        *before* the missed cycles run, so that they see it (see :meth:`_time_inputs`). A
-        select that timed out while the process was stopped returns nothing, hence the polls;
-        and a client's kernel holds back the packages it wrote meanwhile until the first one
-        is acknowledged (Nagle's algorithm: ur_rtde does not set TCP_NODELAY, and with this
-        process stopped nothing acknowledged it): they come in right after that read, so the
-        sockets are polled until they are quiet, within a bound."""
-        end = time.monotonic() + LATE_READ_S
-        if self.inbox:
-            self._ack_now()
-        while True:
-            before = len(self.inbox)
-            self._handle(select(0))
-            if len(self.inbox) > before:
-                self._ack_now()
-            else:
-                events = select(max(0.0, min(LATE_QUIET_S, end - time.monotonic())))
-                if not events:
-                    return
-                self._handle(events)
-            if time.monotonic() >= end:
-                return
-
-    def _ack_now(self) -> None:
-        """Acknowledge what the RTDE connections sent, now (TCP_QUICKACK), instead of with the
-        next data package out: the client's kernel then releases what Nagle held back."""
-        for c in self.conns:
-            if c.kind == "rtde" and not c.closed:
-                c.quickack()
-
-    def _gc_timer(self, phase: str, info: dict) -> None:
-        if phase == "start":
-            self._gc_started = time.perf_counter()
-        elif self._gc_started is not None:
-            pause = time.perf_counter() - self._gc_started
-            self._gc_started = None
-            if pause > self.ctrl.counters["max_gc_pause_s"]:
-                self.ctrl.counters["max_gc_pause_s"] = pause
-
-    def _handle(self, events) -> None:
-        for key, mask in events:
-            data = key.data
-            if isinstance(data, tuple):
-                self._accept(key.fileobj, *data)
-                continue
-            if mask & selectors.EVENT_READ and not data.closed:
-                data.on_readable()
-            if mask & selectors.EVENT_WRITE and not data.closed:
-                data.on_writable()
-
-    def _time_inputs(self, read_at: float, next_tick: float, n: int) -> None:
-        """Give the input packages of this wake the time they take effect.
-
-        A wake on time (at most one cycle due): the next cycle, as read. A late wake (the
-        process got no CPU for a while, ``n`` cycles are due): the packages arrived while
-        nobody read them, but when, the server cannot tell (loopback TCP merges the queued
-        segments, and the kernel's receive timestamp is the newest one's). A client streams
-        at a steady rate, so each connection's packages are spread evenly, in order, over
-        the ``n`` cycles about to run, the last one in the last cycle. Applied all at the
-        first of them (as before), a stream of servo targets became one jump of several
-        periods in one cycle, and the arm's own speed check stopped it, though no target
-        was ever too fast for the time between the client's sends."""
-        inbox, self.inbox = self.inbox, []
-        ctrl = self.ctrl
-        if n <= 1:
-            at = min(read_at, next_tick)
-            for _, values in inbox:
-                ctrl.receive_inputs(values, at)
-            return
-        dt = ctrl.dt
-        per_conn: dict[int, list[list]] = {}
-        for cid, values in inbox:
-            per_conn.setdefault(cid, []).append(values)
-        span = n * dt
-        start = next_tick - dt
-        for packages in per_conn.values():
-            m = len(packages)
-            for j, values in enumerate(packages):
-                # the half-cycle margin keeps float rounding from pushing one past its cycle
-                ctrl.receive_inputs(values, start + (j + 1) * span / m - 0.5 * dt)
 
     def _stream(self, now: float, final: int, late: bool = False) -> None:
         """Send the data packages due at the current cycle; ``final`` is the last cycle of
@@ -675,7 +572,6 @@ class Server:
             if msgs:
                 for m in msgs:
                     conn.send(m)
-            sent = False
             for r in conn.outputs:
                 if cycles < r.next_due - 1e-9:
                     continue
@@ -700,15 +596,6 @@ class Server:
                         counters["max_data_gap_s"] = gap
                 r.last_sent = now
                 r.next_due += r.period_cycles
-                sent = True
-            if sent and conn.inputs:
-                # Sending puts the connection back into delayed-ACK ("ping-pong") mode;
-                # TCP_QUICKACK takes it out again, so that what the client writes while this
-                # process has no CPU is acknowledged by the kernel and Nagle's algorithm does
-                # not hold the rest back until the next wake (see _read_late). Measured with
-                # tests/test_vurc_late_cycles.py's freezes: without it the catch-up missed the
-                # held-back servo targets in 3 of 10 runs, with it in 3 of about 60.
-                conn.quickack()
 
     # -- the fault side channel ----------------------------------------------------------
     def fault(self, req: dict) -> dict:
@@ -730,7 +617,7 @@ class Server:
             # the largest gap ending after this point counts (a stream that is stalled now
             # still shows its gap when it resumes)
             for k in ("max_data_gap_s", "overruns", "max_cycle_lateness_s", "late_packages",
-                      "skipped_packages", "oversized_inputs", "max_gc_pause_s"):
+                      "skipped_packages", "oversized_inputs"):
                 ctrl.counters[k] = 0
             return {"ok": True}
         if cmd == "protective_stop":
