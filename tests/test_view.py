@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, SRC, in_ci
+from test_run_sim import small_config
 from urbop.view.feed import SAMPLES_KEPT, ViewFeed
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
@@ -205,7 +206,10 @@ def test_a_page_in_chromium_shows_the_run_and_its_stop_button_stops_the_arm(tmp_
 
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(SRC))
+    # The small camera of the other live-path tests: at the default 1920x1080 a loaded 2-core
+    # machine rendered 6 frames in 1.7 s and the ball fell off before STOP was pressed.
     p = subprocess.Popen([sys.executable, "-m", "urbop", "run", "--sim", "--view", "0", "--duration", "120",
+                          "--config", str(small_config(tmp_path)),
                           "--quiet", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=env, start_new_session=True)
     try:
