@@ -373,9 +373,10 @@ def test_set_tcp_shifts_the_reported_pose(vurc, ready):
     Rn = [[sum(tilt[i][k] * R[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
     tilted = tcp[:3] + kin.matrix_to_rotvec(Rn)
     assert c.moveL(tilted, 0.25, 1.2)
-    reached(r, tilted)
+    # The TCP's position stays put through this move: wait for the orientation too (the receive
+    # interface's stream can be a few cycles behind moveL's return on a loaded machine).
+    wait_for(lambda: kin.pose_error(r.getActualTCPPose(), tilted)[1] < 1e-6, what="TCP tilted")
     assert r.getActualTCPPose()[:3] == pytest.approx(tcp[:3], abs=1e-9)
-    assert kin.pose_error(r.getActualTCPPose(), tilted)[1] < 1e-6     # acos resolution
 
 
 def test_is_pose_within_safety_limits(vurc, ready):
