@@ -182,17 +182,13 @@ def _execute_many(sweeps, args: argparse.Namespace, label: str, resumes) -> list
     return statuses
 
 
-def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
-    """summary.json/csv and the plots from what results.csv holds; prints a short table."""
+def write_plots_and_summary_csv(plan, out: Path, traces, summary: list[dict], title: str) -> tuple[list[str], dict]:
+    """Per swept parameter the x/y-against-time and path plots, the heat map of the first two
+    swept ones, summary.csv; returns the plot files and the outcome counts (any plan: the
+    UR3e's and the rig's)."""
     from urbop.experiments.plots import plot_heatmap, plot_paths, plot_time
-    from urbop.experiments.sweep import load_traces, read_results, summarise
-    from urbop.runio import CsvRowWriter, write_json_atomic
+    from urbop.runio import CsvRowWriter
 
-    rows = read_results(out / "results.csv")
-    summary = summarise(plan, rows)
-    traces = load_traces(out)
-    c = plan.cfg
-    title = title or f"{c.control.controller} sweep on the twin"
     plots = []
     for k, p in enumerate(plan.params):
         if len(p.values_si) < 2:
@@ -209,6 +205,20 @@ def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
             for r in summary:
                 w.write(r)
     counts = {k: sum(r[k] for r in summary) for k in ("settled", "slow", "limit_cycle", "unstable", "fell_off")}
+    return plots, counts
+
+
+def _report(plan, out: Path, status: dict, title: str | None = None) -> dict:
+    """summary.json/csv and the plots from what results.csv holds; prints a short table."""
+    from urbop.experiments.sweep import load_traces, read_results, summarise
+    from urbop.runio import write_json_atomic
+
+    rows = read_results(out / "results.csv")
+    summary = summarise(plan, rows)
+    traces = load_traces(out)
+    c = plan.cfg
+    title = title or f"{c.control.controller} sweep on the twin"
+    plots, counts = write_plots_and_summary_csv(plan, out, traces, summary, title)
     write_json_atomic(out / "summary.json", {
         "trials": status["total"], "finished": status["done"], "interrupted": status["interrupted"],
         "complete": status["done"] == status["total"], "wall_s_this_run": status.get("wall_s"),

@@ -93,9 +93,9 @@ def run_rig_sweep(args: argparse.Namespace) -> int:
 
 def report_rig(plan, out: Path, status: dict) -> dict:
     """summary.json/csv and the plots from what results.csv holds; prints a short table."""
-    from urbop.experiments.plots import plot_heatmap, plot_paths, plot_time
+    from urbop.commands.sweep import write_plots_and_summary_csv
     from urbop.experiments.sweep import load_traces, read_results, summarise
-    from urbop.runio import CsvRowWriter, write_json_atomic
+    from urbop.runio import write_json_atomic
     from urbop.sim.servo_rig.rigfile import spec_to_dict
 
     rows = read_results(out / "results.csv")
@@ -104,22 +104,7 @@ def report_rig(plan, out: Path, status: dict) -> dict:
                    for c in dict.fromkeys(case.scenario for case in plan.cases)}
     traces = load_traces(out)
     title = f"{plan.controller} sweep on the servo-4bar rig"
-    plots = []
-    for k, p in enumerate(plan.params):
-        if len(p.values_si) < 2:
-            continue
-        if plot_time(out / f"time-{p.name}.png", plan, traces, k, f"{title}: {p.name}"):
-            plots.append(f"time-{p.name}.png")
-        if plot_paths(out / f"paths-{p.name}.png", plan, traces, k, f"{title}: {p.name}"):
-            plots.append(f"paths-{p.name}.png")
-    multi = [k for k, p in enumerate(plan.params) if len(p.values_si) >= 2]
-    if len(multi) >= 2 and plot_heatmap(out / "heatmap.png", plan, summary, multi[0], multi[1]):
-        plots.append("heatmap.png")
-    if summary:
-        with CsvRowWriter(out / "summary.csv", list(summary[0])) as w:
-            for r in summary:
-                w.write(r)
-    counts = {k: sum(r[k] for r in summary) for k in ("settled", "slow", "limit_cycle", "unstable", "fell_off")}
+    plots, counts = write_plots_and_summary_csv(plan, out, traces, summary, title)
     rig = spec_to_dict(plan.rig)
     write_json_atomic(out / "summary.json", {
         "rig": "servo-4bar", "trials": status["total"], "finished": status["done"],
