@@ -41,6 +41,9 @@ RTDE_SNDBUF = 256 * 1024
 # A late wake-up runs the missed cycles, at most this many (0.5 s); beyond that the missed
 # cycles are dropped and the controller's timestamp falls behind the wall clock by as much.
 MAX_CATCH_UP_CYCLES = 250
+# A program received on a script port starts this long after its last line arrived (a real
+# controller compiles it first and takes longer; see Server.queue_program).
+PROGRAM_START_S = 0.02
 
 
 def check_loopback(host: str) -> str:
@@ -122,6 +125,21 @@ class Conn:
             return
         self.inbuf += data
         self.handle_input()
+
+    def read_waiting(self) -> None:
+        """Take in everything already in the socket, without waiting."""
+        while not self.closed:
+            try:
+                data = self.sock.recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                data = b""
+            if not data:
+                self.close("peer closed")
+                return
+            self.inbuf += data
+            self.handle_input()
 
     def on_open(self) -> None:
         """Called once the connection is registered with the selector."""
@@ -328,6 +346,7 @@ class DashboardConn(Conn):
                 return
             line = bytes(self.inbuf[:i]).decode("utf-8", "replace")
             del self.inbuf[:i + 1]
+            self.server.read_rtde_inputs()
             text, action = dashboard.reply(self.server.ctrl, line)
             self.send((text + "\n").encode())
             if action == "close":
@@ -378,7 +397,7 @@ class ScriptConn(Conn):
                 self.block_kind = "program" if m.group(1) == "def" else "secondary"
                 self.block_name = m.group(2)
                 return
-            ctrl.receive_program("statement", "<statement>", line.strip(), self.port)
+            self.server.queue_program("statement", "<statement>", line.strip(), self.port)
             return
         self.block.append(line)
         if code == "end":
@@ -388,7 +407,7 @@ class ScriptConn(Conn):
         if self.depth == 0:
             text = "\n".join(self.block) + "\n"
             self.block = []
-            ctrl.receive_program(self.block_kind, self.block_name, text, self.port)
+            self.server.queue_program(self.block_kind, self.block_name, text, self.port)
 
     def on_closed(self) -> None:
         if self.block:
@@ -436,6 +455,7 @@ class Server:
         self._ids = 0
         self.out = out
         self.setups: list[dict] = []
+        self.pending_programs: list[tuple[float, str, str, str, int]] = []
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
         kinds += [(p, ScriptConn) for p in SCRIPT_PORTS]
@@ -476,6 +496,32 @@ class Server:
                 data = b""
             if not data:
                 c.close("peer closed")
+
+    def queue_program(self, kind: str, name: str, text: str, port: int) -> None:
+        """A complete program from a script port: it starts PROGRAM_START_S later.
+
+        A real controller compiles a program before it runs, so a register a client writes
+        just before or just after sending the program is in place when the program starts.
+        ur_rtde relies on that: ``stopScript()`` writes the stop-script command (255) and
+        clears it, and ``reuploadScript()`` sends the control script at once on another
+        socket. Started the moment its last line was read, the new control script met the
+        stale 255 about one run in fifty (the clear was taken in after the script) and ended
+        at once ("Received stop script!")."""
+        self.pending_programs.append((time.monotonic() + PROGRAM_START_S, kind, name, text, port))
+
+    def start_due_programs(self, now: float) -> None:
+        while self.pending_programs and self.pending_programs[0][0] <= now:
+            _, kind, name, text, port = self.pending_programs.pop(0)
+            self.read_rtde_inputs()
+            self.ctrl.receive_program(kind, name, text, port)
+
+    def read_rtde_inputs(self) -> None:
+        """Read what the RTDE connections have waiting, before a program or a dashboard
+        command takes effect: the selector lists the sockets of one wake-up in no particular
+        order, and a real controller takes each message in the order it came."""
+        for c in list(self.conns):
+            if c.kind == "rtde" and not c.closed:
+                c.read_waiting()
 
     def note(self, text: str) -> None:
         self.ctrl.log_text(text)
@@ -534,6 +580,8 @@ class Server:
             now = monotonic()
             if now < next_tick:
                 continue
+            if self.pending_programs:
+                self.start_due_programs(now)
             due = int((now - next_tick) / dt) + 1
             late = now - next_tick
             if late > counters["max_cycle_lateness_s"]:

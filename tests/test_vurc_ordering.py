@@ -1,0 +1,94 @@
+"""The virtual controller takes a register write that comes with a new program in time.
+
+ur_rtde's ``stopScript()`` writes the stop-script command (255) to the command register and
+clears it; ``reuploadScript()`` then sends the control script on another socket at once. A
+real controller compiles the program before it runs, so the clear is in place by then. The
+virtual one used to start the script the moment its last line was read, and about one run in
+fifty the clear was taken in after that: the new script met the stale 255 and ended at once
+("Received stop script!"; the CI flake of
+tests/test_vurc_nohang.py::test_every_dashboard_method_answers, 2 of 100 in a loop of
+pause/play/stop/stopScript/reuploadScript against the real ur_rtde client).
+
+Here the server runs in-process and the worst case is forced on every run: the script is
+taken in, a controller cycle passes, and only then does the clear arrive.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+from test_vurc_program import MINI
+
+from urbop.sim.vurc.controller import PLAYING, ControlProgram, VurcOptions
+from urbop.sim.vurc.launcher import free_host
+from urbop.sim.vurc.rtdeclient import RtdeProbe
+from urbop.sim.vurc.server import PROGRAM_START_S, ScriptConn, Server
+
+REG = "input_int_register_24"      # the command register of the MINI script (offset 24)
+
+
+def wait_for(pred, timeout=3.0, what=""):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class HoldAfterScript:
+    """Wraps the server loop's selector: once the script's socket has been read and a
+    controller cycle has run since, the loop waits until the test says go."""
+
+    def __init__(self, server: Server) -> None:
+        self.server = server
+        self.select = server.sel.select
+        self.script_read_at_cycle: int | None = None
+        self.held = threading.Event()
+        self.go = threading.Event()
+        server.sel.select = self
+
+    def __call__(self, timeout=None):
+        seen = self.script_read_at_cycle
+        if seen is not None and not self.go.is_set() and self.server.ctrl.cycles > seen:
+            self.held.set()
+            self.go.wait(5.0)
+        events = self.select(timeout)
+        if seen is None and any(isinstance(key.data, ScriptConn) for key, _ in events):
+            self.script_read_at_cycle = self.server.ctrl.cycles
+        return events
+
+
+def test_a_register_cleared_right_after_the_script_was_sent_is_in_place_when_it_starts():
+    host = free_host(fault_port=30100)
+    server = Server(VurcOptions(host=host))
+    hold = HoldAfterScript(server)
+    loop = threading.Thread(target=server.serve_forever, daemon=True)
+    loop.start()
+    ctrl = server.ctrl
+    try:
+        with RtdeProbe(host) as rtde, socket.create_connection((host, 30003), timeout=3.0) as script:
+            assert rtde.negotiate()
+            setup = rtde.setup_inputs([REG])
+            assert setup.recipe_id > 0, setup
+            assert rtde.start()
+            rtde.send_inputs(setup.recipe_id, ["INT32"], [255])      # the stop-script command
+            wait_for(lambda: ctrl.in_int[24] == 255, what="the stop-script command to arrive")
+            sent = time.monotonic()
+            script.sendall(MINI.encode())                            # the new script ...
+            wait_for(hold.held.is_set, what="the server to take the script in and run a cycle")
+            rtde.send_inputs(setup.recipe_id, ["INT32"], [0])        # ... and then the clear
+            hold.go.set()
+            wait_for(lambda: ctrl.programs, what="the script to start")
+            started = time.monotonic()
+            time.sleep(0.05)                                          # 25 controller cycles
+            log = [text for _, text in ctrl.log]
+            assert "Received stop script!" not in log, log[-6:]
+            assert isinstance(ctrl.program, ControlProgram) and ctrl.runtime_state == PLAYING, log[-6:]
+            assert ctrl.in_int[24] == 0
+            assert started - sent >= PROGRAM_START_S
+    finally:
+        server.running = False
+        loop.join(5.0)
