@@ -127,7 +127,7 @@ class VirtualController:
         self.log: deque[tuple[float, str]] = deque(maxlen=400)
         # Every motion command a control program received (a rehearsal checks each against the
         # envelope): (controller time s, command label, pose or joint target, the 6 registers after).
-        self.motion_log: deque[tuple[float, str, list[float], list[float]]] = deque(maxlen=200_000)
+        self.motion_log: deque[tuple[float, str, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=200_000)
         self.text_out: list[tuple[str, int]] = []     # RTDE text messages to broadcast
         self.counters: dict[str, float] = {
             "cycles": 0, "packets_streamed": 0, "inputs_received": 0, "commands": 0,

@@ -292,8 +292,11 @@ class ControlProgram:
     def _log_motion(self, cmd: int) -> None:
         label = self.spec.commands.get(cmd, "")
         if label in MOTION_LABELS:
-            self.ctrl.motion_log.append((round(self.ctrl.timestamp, 4), label, self._pose(0),
-                                         [self._fi(6 + k) for k in range(6)]))
+            # tuples of floats only: the cyclic garbage collector stops tracking them, so a
+            # long log (200 000 entries) does not make each full collection of this process
+            # traverse it (with lists: 150 ms pauses of the 2 ms loop after some minutes at 500 Hz)
+            self.ctrl.motion_log.append((round(self.ctrl.timestamp, 4), label, tuple(self._pose(0)),
+                                         tuple(self._fi(6 + k) for k in range(6))))
 
     def _process(self, cmd: int) -> None:
         ctrl = self.ctrl
