@@ -154,6 +154,48 @@ def test_a_camera_that_dies_mid_run_ends_the_run_and_stops_the_arm():
     assert ("error", {"message": "camera 0: the camera stopped delivering frames"}) in events
 
 
+@pytest.mark.parametrize("sig, reason", [("SIGINT", "interrupted"), ("SIGTERM", "terminated")])
+def test_a_signal_whose_exception_a_finalizer_dropped_still_ends_the_run(sig, reason, monkeypatch):
+    """Python drops an exception raised inside a finalizer; a signal's exception can be raised
+    there (it comes at whatever bytecode runs next). The run still ends, the arm stopped."""
+    import os
+    import signal
+    import sys
+
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    signum = getattr(signal, sig)
+
+    class SignalInFinalizer:
+        def __del__(self):
+            os.kill(os.getpid(), signum)
+            for _ in range(10000):      # the handler runs here, inside the finalizer
+                pass
+
+    class Camera:
+        n = 0
+
+        def read(self):
+            self.n += 1
+            if self.n == 10:
+                SignalInFinalizer()      # made and dropped at once: its finalizer runs now
+            return src.read()
+
+        def close(self):
+            pass
+
+    rig.start()
+    try:
+        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=3.0)
+    finally:
+        rig.stop()
+    assert len(dropped) == 1                  # the signal's exception was indeed dropped
+    assert res.reason == reason and 10 <= res.frames <= 11 and arm.stopped
+
+
 class _CornerArm(SimArm):
     """A twin arm whose safety verdicts on the envelope's corners are scripted: ur_rtde answers
     False both for a pose outside the limits and for a command that did not complete."""

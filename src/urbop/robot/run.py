@@ -114,6 +114,41 @@ def home_geometry(cfg: Config, current_pose: np.ndarray) -> PlateGeometry:
     return geom
 
 
+class StopSignals:
+    """Ctrl-C (SIGINT) and SIGTERM for the 30 Hz loop, noted as well as raised.
+
+    Python raises a signal handler's exception at whatever bytecode the main thread runs next,
+    and one raised inside a finalizer (``__del__``, a weakref callback, a garbage collection)
+    is printed and dropped. A run once went on for its whole duration after a SIGINT. So the
+    handler notes the signal first, and the loop calls :meth:`check` every frame: a signal whose
+    exception was lost still ends the run, one frame later, the same way."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+
+    def install(self) -> Callable[[], None]:
+        """Install the handlers (main thread only); returns a function restoring the old ones."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def handler(signum, frame):  # noqa: ARG001
+            self.received = signum
+            self.check()
+
+        old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def restore() -> None:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return restore
+
+    def check(self) -> None:
+        if self.received == signal.SIGINT:
+            raise KeyboardInterrupt
+        if self.received == signal.SIGTERM:
+            raise Terminated()
+
+
 def install_sigterm() -> Callable[[], None]:
     """Turn SIGTERM into :class:`Terminated` in the main thread; returns a restore function."""
     if threading.current_thread() is not threading.main_thread():
@@ -181,7 +216,8 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
     # do that now, not while the streamer needs the interpreter to keep its deadlines.
     cam = calibration.camera
     calibration.to_plate(cam.width_px / 2.0, cam.height_px / 2.0)
-    restore = install_sigterm()
+    signals = StopSignals()
+    restore = signals.install()
     hold_s = cfg.robot.ball_lost_hold_s
     dry_ball = DryRunBall(cfg.ball.k) if dry_run else None
     last_seen = None
@@ -194,6 +230,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
         if on_started is not None:
             on_started()
         while True:
+            signals.check()
             if streamer.error is not None:
                 raise streamer.error
             if stop_check is not None:
