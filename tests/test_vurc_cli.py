@@ -12,7 +12,7 @@ import pytest
 
 from urbop.errors import RobotError
 from urbop.sim.vurc import VurcProcess
-from urbop.sim.vurc.launcher import free_host, ports_free
+from urbop.sim.vurc.launcher import fifo_permitted, free_host, ports_free
 
 
 @pytest.mark.parametrize("host", ["192.168.1.5", "0.0.0.0", "::1", "example.com"])
@@ -33,6 +33,7 @@ def test_non_loopback_hosts_are_refused_in_one_line(cli, host):
     (["--nice", "50"], "within -20..19"),
     (["--rt-priority", "100"], "within 1..99"),
     (["--polyscope", "5.11.1.0"], "BUILD > 0"),
+    (["--rt-if-permitted"], "needs --rt-priority"),
 ])
 def test_bad_flags_are_one_line_errors(cli, args, expect):
     res = cli("vurc", "--host", "127.0.0.1", *args)
@@ -82,6 +83,18 @@ def test_launcher_stops_the_process_and_frees_the_ports():
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
     assert ports_free(host)
+
+
+def test_a_twin_that_asks_for_sched_fifo_where_permitted_says_what_it_got():
+    """run --sim and sweep --sim start their controller so; it starts either way."""
+    expected = "SCHED_FIFO 10" if fifo_permitted() else "normal (SCHED_FIFO not permitted)"
+    with VurcProcess(rt_priority=10, rt_if_permitted=True) as v:
+        assert v.scheduling == expected
+        with open(f"/proc/{v.pid}/stat") as fh:
+            policy = int(fh.read().rsplit(")", 1)[1].split()[38])     # field 41: policy
+        assert policy == (1 if expected.startswith("SCHED_FIFO") else 0)
+    with VurcProcess() as v:
+        assert v.scheduling == "normal"
 
 
 def test_launcher_reports_a_child_that_dies_at_start():

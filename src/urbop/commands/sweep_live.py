@@ -153,12 +153,12 @@ class _Rig:
                 from urbop.commands.run import check_sim_host
                 from urbop.sim.camera import synthetic_calibration, synthetic_hsv
                 from urbop.sim.rig import ArmPoseReader
-                from urbop.sim.vurc.launcher import VurcProcess, free_host
+                from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
 
                 self.cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
                 self.hsv = synthetic_hsv(cfg.render, self.cal)
                 host = check_sim_host(args.sim_host) if args.sim_host else free_host()
-                self.vurc = VurcProcess(host=host).__enter__()
+                self.vurc = VurcProcess(host=host, rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True).__enter__()
                 self.host = self.vurc.host
                 self.recv = ArmPoseReader(self.host, cfg.robot.rtde_frequency_hz)
                 print(f"urbop sweep --sim: virtual UR3e controller on {self.host}; camera {cfg.camera.width_px}x"

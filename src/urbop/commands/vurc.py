@@ -99,6 +99,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run the server under SCHED_FIFO at priority N (1-99), as a real controller's "
                         "real-time kernel would; it sleeps between its 2 ms cycles, so it takes a "
                         "fraction of a core (needs root or CAP_SYS_NICE)")
+    p.add_argument("--rt-if-permitted", action="store_true",
+                   help="with --rt-priority: where SCHED_FIFO is not permitted, run at normal priority "
+                        "instead of refusing to start (the side channel's hello says which)")
     p.add_argument("--quiet", action="store_true", help="do not print the ready line")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="exit when the process that started this one ends (the Python launcher sets it, so "
@@ -140,16 +143,23 @@ def run(args: argparse.Namespace) -> int:
         except PermissionError:
             raise ConfigError(f"--nice {args.nice}: not permitted to raise the priority (needs root or "
                               f"CAP_SYS_NICE); leave out --nice") from None
+    if args.rt_if_permitted and not args.rt_priority:
+        raise ConfigError("--rt-if-permitted needs --rt-priority N (the SCHED_FIFO priority to ask for)")
+    scheduling = "normal"
     if args.rt_priority:
         if not 1 <= args.rt_priority <= 99:
             raise ConfigError(f"--rt-priority {args.rt_priority}: expected a SCHED_FIFO priority within 1..99")
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+            scheduling = f"SCHED_FIFO {args.rt_priority}"
         except PermissionError:
-            raise ConfigError(f"--rt-priority {args.rt_priority}: not permitted to use SCHED_FIFO (needs root "
-                              f"or CAP_SYS_NICE); leave out --rt-priority") from None
+            if not args.rt_if_permitted:
+                raise ConfigError(f"--rt-priority {args.rt_priority}: not permitted to use SCHED_FIFO (needs root "
+                                  f"or CAP_SYS_NICE); leave out --rt-priority") from None
+            scheduling = "normal (SCHED_FIFO not permitted)"
     server = Server(opts, out=None if args.quiet else sys.stdout,
                     parent_pid=os.getppid() if args.exit_with_parent else None)
+    server.scheduling = scheduling
     stopped_by: list[int] = []
 
     def stop(signum, frame):

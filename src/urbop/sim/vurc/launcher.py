@@ -41,6 +41,13 @@ def _stop_all_at_exit() -> None:
 atexit.register(_stop_all_at_exit)
 
 
+# The SCHED_FIFO priority the twin's controller asks for in `run --sim` and `sweep --sim`
+# (where permitted): a real controller runs on its own real-time machine, never starved by the
+# client's load; below urbop's own streamer and ur_rtde worker threads ([robot] rt_priority 20),
+# so the twin does not disturb the timing of the code under test.
+TWIN_RT_PRIORITY = 10
+
+
 def fifo_permitted() -> bool:
     """Whether this user may run a server under SCHED_FIFO (``rt_priority``: root or
     CAP_SYS_NICE), asked of a short-lived child so the caller keeps its own scheduling."""
@@ -87,14 +94,17 @@ class VurcProcess:
 
     ``host="auto"`` picks a free loopback address (see :func:`free_host`). Keyword options
     map to ``urbop vurc`` flags: ``home_deg``, ``fault_port``, ``serial``, ``power_off``,
-    ``local_control``, ``pstop_unlock_delay_s``, ``tcp_speed_limit_mps``, ``boundary_mm``, ``nice``, ``rt_priority``.
+    ``local_control``, ``pstop_unlock_delay_s``, ``tcp_speed_limit_mps``, ``boundary_mm``, ``nice``,
+    ``rt_priority``; ``rt_if_permitted`` runs it at normal priority where SCHED_FIFO is not
+    permitted (``scheduling`` then says what it got).
     """
 
     def __init__(self, host: str = "auto", polyscope: str = "5.11.1", *, home_deg: Sequence[float] | None = None,
                  fault_port: int = 30100, serial: str | None = None, power_off: bool = False,
                  local_control: bool = False, pstop_unlock_delay_s: float | None = None,
                  tcp_speed_limit_mps: float | None = None, boundary_mm: Sequence[float] | None = None,
-                 nice: int = 0, rt_priority: int = 0, startup_timeout_s: float = 20.0) -> None:
+                 nice: int = 0, rt_priority: int = 0, rt_if_permitted: bool = False,
+                 startup_timeout_s: float = 20.0) -> None:
         if host != "auto":
             host = check_loopback(host)
         self.requested_host = host
@@ -121,6 +131,9 @@ class VurcProcess:
             args += ["--nice", str(int(nice))]
         if rt_priority:
             args += ["--rt-priority", str(int(rt_priority))]
+            if rt_if_permitted:
+                args.append("--rt-if-permitted")
+        self.scheduling = ""            # what the child got, from its hello once it serves
         self._args = args
         self.proc: subprocess.Popen | None = None
         self._stderr = None
@@ -187,7 +200,9 @@ class VurcProcess:
             with socket.create_connection((host, RTDE_PORT), timeout=0.5):
                 pass
             with FaultClient(host, self.fault_port, timeout_s=2.0) as f:
-                return f.request("hello")["pid"] == self.proc.pid
+                hello = f.request("hello")
+            self.scheduling = str(hello.get("scheduling", ""))
+            return hello["pid"] == self.proc.pid
         except (OSError, RobotError):
             return False
 

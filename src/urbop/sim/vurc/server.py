@@ -456,6 +456,7 @@ class Server:
         self.out = out
         self.setups: list[dict] = []
         self.pending_programs: list[tuple[float, str, str, str, int]] = []
+        self.scheduling = "normal"          # what the process got (set by `urbop vurc`)
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
         kinds += [(p, ScriptConn) for p in SCRIPT_PORTS]
@@ -650,7 +651,8 @@ class Server:
         ctrl = self.ctrl
         cmd = req["cmd"]
         if cmd == "hello":
-            return {"ok": True, "pid": os.getpid(), "host": self.host, "polyscope": self.options.version_text}
+            return {"ok": True, "pid": os.getpid(), "host": self.host, "polyscope": self.options.version_text,
+                    "scheduling": self.scheduling}
         if cmd == "state":
             return {"ok": True, "state": ctrl.state()}
         if cmd == "counters":
