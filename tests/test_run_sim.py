@@ -42,6 +42,9 @@ def small_config(tmp_path: Path, extra: str = "") -> Path:
 
 
 def start_run(tmp_path: Path, host: str, *args: str) -> tuple[subprocess.Popen, Path]:
+    # The tests that send a signal or a fault after some frames give a long --duration: on a
+    # loaded machine the camera may render slower than real time, and a 20 s run once ended by
+    # itself (exit 0) just as its SIGINT came.
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(SRC))
     p = subprocess.Popen([sys.executable, "-m", "urbop", "run", "--sim", "--sim-host", host, "--quiet",
@@ -107,7 +110,7 @@ def test_run_sim_balances_the_ball_through_ur_rtde(tmp_path):
 ])
 def test_every_controller_fault_ends_the_run_with_a_clear_message(tmp_path, fault, message):
     host = free_host()
-    p, out = start_run(tmp_path, host, "--duration", "20")
+    p, out = start_run(tmp_path, host, "--duration", "120")
     wait_for_rows(out, 20, p)
     with FaultClient(host) as f:
         {"protective_stop": f.protective_stop, "emergency_stop": f.emergency_stop,
@@ -145,7 +148,7 @@ def rtde_worker_of(pid: int) -> int:
 def test_a_crash_of_the_ur_rtde_client_is_a_lost_connection_not_a_dead_run(tmp_path):
     """ur_rtde 1.6.5 can segfault when a connection drops while commands are being sent: the
     client lives in a worker process, so a crash there ends the run cleanly, outputs written."""
-    p, out = start_run(tmp_path, free_host(), "--duration", "20")
+    p, out = start_run(tmp_path, free_host(), "--duration", "120")
     wait_for_rows(out, 20, p)
     os.kill(rtde_worker_of(p.pid), signal.SIGSEGV)
     stdout, stderr = p.communicate(timeout=60)
@@ -188,15 +191,18 @@ def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path
     for attempt in range(3):
         run_dir = tmp_path / f"try{attempt}"
         run_dir.mkdir()
-        p, out = start_run(run_dir, free_host(), "--duration", "20")
+        p, out = start_run(run_dir, free_host(), "--duration", "120")
         wait_for_rows(out, 30, p)
         p.send_signal(sig)
         stdout, stderr = p.communicate(timeout=60)
         if p.returncode == 1 and "PROTECTIVE_STOP" in stderr and attempt < 2:
             continue
         break
-    assert p.returncode == code, stderr
+    log = out / "controller_log.txt"
+    assert p.returncode == code, stderr + "\ncontroller log (tail):\n" + (
+        "".join(log.read_text().splitlines(True)[-15:]) if log.exists() else "(none)")
     assert "Traceback" not in stderr
+    assert "Program rtde_control started" in log.read_text()      # the twin's log is kept with the run
     s = json.loads((out / "summary.json").read_text())
     assert s["reason"] == reason and s["streamer"]["arm_stopped"] is True
     frames = rows(out / "trajectory.csv")

@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # Every file `urbop run` may write into --out (what --overwrite replaces).
-OUTPUTS = ("summary.json", "trajectory.csv", "ticks.csv", "events.jsonl", "trajectory.png", "ur_rtde.log")
+OUTPUTS = ("summary.json", "trajectory.csv", "ticks.csv", "events.jsonl", "trajectory.png", "ur_rtde.log",
+           "controller_log.txt")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -286,7 +287,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
     from urbop.robot.run import print_status, run_loop
     from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
     from urbop.sim.rig import ArmPoseReader, RigCamera, SimRig
-    from urbop.sim.vurc.launcher import VurcProcess, free_host
+    from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
     from urbop.vision.calibration import load_calibration, load_hsv
     from urbop.vision.detector import BallDetector, DetectorConfig
 
@@ -302,7 +303,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
         print("urbop run: DRY RUN: read-only connection, no program is uploaded, nothing is sent to the arm; "
               "the poses a closed-loop run would send are computed, logged (ticks.csv) and plotted (dry_run.png)")
     dry = _DryRunLog() if args.dry_run else None
-    with VurcProcess(host=host) as vurc:
+    with VurcProcess(host=host, rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as vurc:
         arm = _make_arm(vurc.host, cfg, args, out)
         recv = None
         rig = None
@@ -349,7 +350,9 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
             if recv is not None:
                 recv.close()
             arm.disconnect()
+            _save_controller_log(vurc, out)
     summary = _summary(cfg, result, rig, live=False, controller=controller)
+    summary["virtual_controller"] = {"host": vurc.host, "scheduling": vurc.scheduling}
     if dry is not None:
         summary.update(dry.summary(cfg, geom))
         dry.plot(out / "dry_run.png", cfg, geom)
@@ -357,6 +360,20 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
     writers.write_summary(summary)
     _finish(out, cfg, result, summary, rig, writers.record, feed)
     return _exit_code(result)
+
+
+def _save_controller_log(vurc, out: Path) -> None:
+    """The virtual controller's own log (programs started and stopped, commands it refused,
+    protective stops, dashboard actions), as ``controller_log.txt`` beside the run's files:
+    what a real controller's log would show after a run. Nothing is lost if it is gone."""
+    try:
+        entries = vurc.faults.log()
+    except RobotError:
+        return
+    with open(out / "controller_log.txt", "w") as fh:
+        fh.write("# controller time s, message (the last 400 messages of urbop's virtual UR3e controller)\n")
+        for t, text in entries:
+            fh.write(f"{t:.3f} {text}\n")
 
 
 def check_sim_host(host: str) -> str:
@@ -658,7 +675,8 @@ def _finish(out: Path, cfg: Config, result, summary: dict[str, Any], rig, record
     print(f"  wrote {out}/: summary.json, trajectory.csv, ticks.csv, events.jsonl"
           + (", trajectory.png" if rig is not None else "")
           + (", dry_run.png (the poses a closed-loop run would send)" if summary.get("dry_run") else "")
-          + (", ur_rtde.log (what ur_rtde printed)" if log.exists() and log.stat().st_size else ""))
+          + (", ur_rtde.log (what ur_rtde printed)" if log.exists() and log.stat().st_size else "")
+          + (", controller_log.txt (the virtual controller's log)" if (out / "controller_log.txt").exists() else ""))
     if record is not None:
         print(f"  {record.describe()}")
     if feed is not None:
