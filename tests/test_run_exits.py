@@ -56,7 +56,7 @@ def started_run(tmp_path: Path, host: str, attempts: int = 3):
     what is tested here is the exit, not the virtual controller's timing."""
     for k in range(attempts):
         (tmp_path / f"try{k}").mkdir()
-        p, out = start_run(tmp_path / f"try{k}", host, "--duration", "20")
+        p, out = start_run(tmp_path / f"try{k}", host, "--duration", "120")
         try:
             wait_for_rows(out, 20, p)
             return p, out
@@ -129,30 +129,34 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
 
 def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
     cfg = load_config(overrides=small_camera_overrides())
-    # One run per source length; a run whose robot program stopped under it before the end
-    # ("refused servoL: its control program is not running", seen once in about three whole
-    # suites, idle or loaded; not yet explained, see the closing note of issue 18) is run again
-    # once. Any other outcome fails at once.
-    runs = [18, 25]
+    # The source ends at the first frame (from the 10th on) after which the plate is commanded
+    # more than `tilted` degrees: so the plate is surely tilted when the source ends, however
+    # fast or slow the machine (a source of a fixed 18 frames once ended with the ball already
+    # near the centre and the plate at 0.05 deg). A run whose robot program stopped under it
+    # before the end ("refused servoL: its control program is not running", seen once in about
+    # three whole suites; not yet explained) is run again once. Any other outcome fails at once.
+    runs = [1.0, 2.5]
     retried = False
     while runs:
-        n_frames = runs.pop(0)
+        tilted = runs.pop(0)
         with FaultClient(vurc.host) as f:
             f.home()
         time.sleep(0.3)
         arm, recv, geom, rig, src, cal, det = rig_parts(cfg, vurc.host)
+        ticks = []
 
         class Ending:
             n = 0
 
             def read(self):
                 self.n += 1
-                return src.read() if self.n <= n_frames else None
+                if self.n > 10 and ticks and math.degrees(inclination_rad(ticks[-1].commanded_tilt_rad)) > tilted:
+                    return None
+                return src.read() if self.n <= 150 else None
 
             def close(self):
                 pass
 
-        ticks = []
         rig.start()
         try:
             res = run_loop(cfg, source=Ending(), arm=arm, geometry=geom, detector=det, calibration=cal,
@@ -164,16 +168,14 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
             arm.disconnect()
         if res.reason == "error" and "control program is not running" in res.error and not retried:
             retried = True
-            runs.insert(0, n_frames)
+            runs.insert(0, tilted)
             continue
         assert res.reason == "end of source", res.error
         assert res.streamer["levelled"] is True, res.streamer["level"]
-        # The plate was tilted when the source ended (the ball starts 60 mm off centre: more
-        # than the level tolerance at the end of tracking, how much depends on the arm's phase
-        # and the load) ...
+        # The plate was tilted when the source ended ...
         last_track = max(i for i, t in enumerate(ticks) if t.mode == "track")
         tilts = [math.degrees(inclination_rad(t.commanded_tilt_rad)) for t in ticks[:last_track + 1]]
-        assert max(tilts) > 1.0 and tilts[-1] > LEVEL_DEG, tilts[-5:]
+        assert max(tilts) > tilted and tilts[-1] > LEVEL_DEG, tilts[-5:]
         # ... and the controller itself has it level now.
         pose = vurc.faults.state()["actual_TCP_pose"]
         assert math.degrees(inclination_rad(geom.tilt_of_tcp_pose(pose))) < LEVEL_DEG
