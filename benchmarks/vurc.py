@@ -29,7 +29,7 @@ import statistics
 import time
 from pathlib import Path
 
-
+from urbop.robot.realtime import request_fifo
 from urbop.sim.vurc import VurcProcess
 from urbop.sim.vurc.arm import trapezoid_duration
 from urbop.sim.vurc.rtdeclient import RtdeProbe
@@ -40,8 +40,9 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def probe_gaps(host: str, seconds: float, out: "mp.Queue") -> None:
+def probe_gaps(host: str, seconds: float, out: "mp.Queue", rt_priority: int = 0) -> None:
     """Separate process: receive 500 Hz data packages for ``seconds``, report the gaps."""
+    request_fifo(rt_priority)
     with RtdeProbe(host) as p:
         p.negotiate()
         p.setup_outputs(["timestamp"], 500.0)
@@ -68,13 +69,13 @@ def probe_gaps(host: str, seconds: float, out: "mp.Queue") -> None:
              "off_grid_steps": sum(abs(x - round(x)) > 1e-6 or x < 0.5 for x in steps)})
 
 
-def servo_run(vurc, c, home, duration: float) -> dict:
+def servo_run(vurc, c, home, duration: float, client_rt_priority: int = 0) -> dict:
     """servoL paced at 500 Hz for ``duration`` s with a separate process receiving the 500 Hz
     stream; prints the run's figures and returns them."""
     host = vurc.host
     faults = vurc.faults
     queue: mp.Queue = mp.get_context("spawn").Queue()
-    prober = mp.get_context("spawn").Process(target=probe_gaps, args=(host, duration, queue))
+    prober = mp.get_context("spawn").Process(target=probe_gaps, args=(host, duration, queue, client_rt_priority))
     prober.start()
     time.sleep(1.0)                     # let the probe connect and start
     faults.reset_counters()
@@ -122,7 +123,12 @@ def main() -> None:
     ap.add_argument("--nice", type=int, default=0, help="niceness change for the server (urbop vurc --nice)")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority for the server (urbop vurc --rt-priority)")
+    ap.add_argument("--client-rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority for the clients (this process's ur_rtde interfaces and the "
+                         "receiving process), as urbop's own ur_rtde worker asks ([robot] rt_priority 20)")
     args = ap.parse_args()
+    if args.client_rt_priority:
+        print(f"clients: {request_fifo(args.client_rt_priority)} (ur_rtde's threads inherit it)")
 
     import rtde_control
     import rtde_io
@@ -203,7 +209,7 @@ def main() -> None:
         # -- servoL at 500 Hz, with a separate process measuring the data stream -----------
         results = []
         for run in range(args.runs):
-            results.append(servo_run(vurc, c, home, args.duration))
+            results.append(servo_run(vurc, c, home, args.duration, args.client_rt_priority))
             print(f"run {run + 1}: load average {os.getloadavg()[0]:.2f}")
         if args.runs > 1:
             print(f"targets (servoL >= 490 Hz, server < 40 % of a core, largest data gap < 20 ms) per run:")
