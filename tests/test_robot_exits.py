@@ -229,3 +229,25 @@ def test_a_read_back_that_cannot_be_true_is_a_fault_with_one_line(bad):
     assert "\n" not in msg
     assert ("not 6 finite numbers" in msg) if bad == "nan" else ("40.0 deg of inclination" in msg)
     assert len(ticks) == 19 and s.arm.stopped      # (the 20th read-back was at start)
+
+
+@pytest.mark.parametrize("log, lost", [
+    ("RTDEControlInterface: Robot is disconnected, reconnecting...\n", True),
+    ("", False),
+])
+def test_a_refusal_after_ur_rtde_reconnected_by_itself_is_a_lost_connection(tmp_path, log, lost):
+    """ur_rtde reconnects on its own after a lost link and stops the control program it then
+    finds running; a command refused because of that is the lost connection, not a stop from
+    the pendant (seen on the twin when a dropped link raced urbop's next servoL)."""
+    from urbop.errors import ConnectionLostError
+    from urbop.robot.arm import ArmState, URRtdeArm
+
+    path = tmp_path / "ur_rtde.log"
+    path.write_text(log)
+    arm = URRtdeArm("127.0.0.1", log_path=path)       # never connected: only the verdict is asked
+    stopped = ArmState(t_s=0.0, tcp_pose=np.zeros(6), q_rad=np.zeros(6), robot_mode=7, safety_mode=1,
+                       runtime_state=1)            # connected, running, normal: the program stopped
+    arm.state = lambda: stopped
+    err = arm._refused("servoL")
+    assert isinstance(err, ConnectionLostError) is lost
+    assert ("reconnected by itself" in str(err)) is lost and "servoL" in str(err)

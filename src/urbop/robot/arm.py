@@ -388,8 +388,26 @@ class URRtdeArm:
             time.sleep(0.01)
         if problem:
             return ConnectionLostError(problem) if "connection" in problem else RobotError(problem)
+        if self._client_reconnected():
+            # ur_rtde reconnects by itself after a lost link and then stops the control program
+            # it finds running ("A script was running on the controller, killing it!"): the
+            # program is not running because the connection was lost.
+            return ConnectionLostError(f"lost the connection to the robot controller (ur_rtde reconnected by "
+                                       f"itself and stopped the running control program; {command} refused)")
         return RobotError(f"the robot refused {command}: its control program is not running "
                           "(stopped by the watchdog, a fault, or from the pendant)")
+
+    def _client_reconnected(self) -> bool:
+        """Whether ur_rtde said it lost and re-made its connection (its own words, in the
+        log its worker process writes)."""
+        if self.log_path is None:
+            return False
+        try:
+            with open(self.log_path, "rb") as fh:
+                text = fh.read().decode("utf-8", "replace").lower()
+        except OSError:
+            return False
+        return "reconnecting" in text
 
     def servo(self, pose: np.ndarray, time_s: float, lookahead_s: float, gain: float) -> float:
         """servoL; returns the monotonic time the command was handed to ur_rtde."""
