@@ -29,12 +29,15 @@ from urbop.robot.arm import URRtdeArm
 from urbop.robot.preflight import run_preflight
 from urbop.robot.run import run_loop
 from urbop.sim.camera import SyntheticCamera, write_synthetic_calibration
-from urbop.sim.vurc.launcher import VurcProcess
+from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
 from urbop.vision.calibration import load_calibration, load_hsv
 from urbop.vision.detector import BallDetector, DetectorConfig
 from urbop.vision.sources import CameraSource, CaptureClock, PacedSource, open_live_source, open_source
 
 from conftest import SRC
+
+# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
+TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
 
 # A 640x360 camera with the first-session envelope (3 deg, 20 deg/s).
 SMALL = ("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
@@ -67,7 +70,7 @@ def rig(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto", pstop_unlock_delay_s=0.0) as v:
+    with VurcProcess(host="auto", pstop_unlock_delay_s=0.0, **TWIN) as v:
         yield v
 
 

@@ -29,11 +29,15 @@ from urbop.sim.arm import SimArm
 from urbop.robot.run import home_geometry, run_loop
 from urbop.robot.safety import inclination_rad
 from urbop.sim.vurc.faults import FaultClient
-from urbop.sim.vurc.launcher import VurcProcess, free_host
+from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, fifo_permitted, free_host
 
 from conftest import SRC, small_camera_overrides
 from test_robot_run import rig_setup
 from test_run_sim import rig_parts, rows, start_run, wait_for_rows
+
+# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
+TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
+FIFO = fifo_permitted()
 
 LEVEL_DEG = 0.5          # issue 18: every exit with a reachable arm within 0.5 deg of level
 
@@ -48,7 +52,7 @@ def program_state(host: str) -> str:
         return f.readline().decode().strip()
 
 
-def started_run(tmp_path: Path, host: str, attempts: int = 3):
+def started_run(tmp_path: Path, host: str, attempts: int = 1 if FIFO else 3):
     """A ``run --sim`` that has processed 20 frames. Under heavy load the virtual arm can
     protective-stop on its own before that (its servo emulation catching up after being starved
     of CPU: "joint 0 speed 2xx deg/s", while the joint speeds urbop plans stay under half the
@@ -78,7 +82,7 @@ def envelope_figures(out: Path) -> tuple[float, float]:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto") as v:
+    with VurcProcess(host="auto", **TWIN) as v:
         yield v
 
 
@@ -132,13 +136,11 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
     # The source ends at the first frame (from the 10th on) after which the plate is commanded
     # more than `tilted` degrees: so the plate is surely tilted when the source ends, however
     # fast or slow the machine (a source of a fixed 18 frames once ended with the ball already
-    # near the centre and the plate at 0.05 deg). A run whose robot program stopped under it
-    # before the end ("refused servoL: its control program is not running", seen once in about
-    # three whole suites; not yet explained) is run again once. Any other outcome fails at once.
-    runs = [1.0, 2.5]
-    retried = False
-    while runs:
-        tilted = runs.pop(0)
+    # near the centre and the plate at 0.05 deg). (A run whose new control script met the last
+    # run's stale stop-script command used to stop under it, "its control program is not
+    # running", about once in three suites; fixed in the virtual controller, see
+    # tests/test_vurc_ordering.py: such a run now fails here.)
+    for tilted in (1.0, 2.5):
         with FaultClient(vurc.host) as f:
             f.home()
         time.sleep(0.3)
@@ -166,11 +168,7 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
             rig.stop()
             recv.disconnect()
             arm.disconnect()
-        if res.reason == "error" and "control program is not running" in res.error and not retried:
-            retried = True
-            runs.insert(0, tilted)
-            continue
-        assert res.reason == "end of source", res.error
+        assert res.reason == "end of source", (res.error, vurc.faults.log()[-8:])
         assert res.streamer["levelled"] is True, res.streamer["level"]
         # The plate was tilted when the source ended ...
         last_track = max(i for i, t in enumerate(ticks) if t.mode == "track")

@@ -26,11 +26,15 @@ from urbop.robot.run import home_geometry, run_loop
 from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
 from urbop.sim.rig import RigCamera, SimRig
 from urbop.sim.vurc.faults import FaultClient
-from urbop.sim.vurc.launcher import VurcProcess, free_host
+from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, fifo_permitted, free_host
 from urbop.vision.detector import BallDetector, DetectorConfig
 
 from conftest import SRC, small_camera_overrides
 from test_robot_run import GarbageDetector
+
+# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
+TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
+FIFO = fifo_permitted()
 
 SMALL = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
 
@@ -184,11 +188,11 @@ def test_ctrl_c_at_a_terminal_reaches_every_process_and_still_stops_the_arm(tmp_
 
 @pytest.mark.parametrize("sig, code, reason", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
 def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path, sig, code, reason):
-    # Under load the virtual arm can protective-stop on its own ("joint 0 speed 2xx deg/s": its
-    # servo emulation catching up after being starved of CPU, an open item of the virtual
-    # controller's fidelity); such a run is tried again, at most twice: what is tested here is
-    # the exit on a signal. Any other outcome fails at once.
-    for attempt in range(3):
+    # A twin controller at normal priority, starved of CPU under load, can protective-stop on its
+    # own ("joint 0 speed 2xx deg/s": its servo emulation catching up); where SCHED_FIFO is not
+    # permitted such a run is tried again, at most twice: what is tested here is the exit on a
+    # signal. Under SCHED_FIFO (run --sim asks for it) the twin is not starved: no retry.
+    for attempt in range(3 if not FIFO else 1):
         run_dir = tmp_path / f"try{attempt}"
         run_dir.mkdir()
         p, out = start_run(run_dir, free_host(), "--duration", "120")
@@ -215,7 +219,7 @@ def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path
 # -- in-process runs against one virtual controller ------------------------------------------
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto") as v:
+    with VurcProcess(host="auto", **TWIN) as v:
         yield v
 
 
