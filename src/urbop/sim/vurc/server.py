@@ -113,33 +113,25 @@ class Conn:
             self.writing = False
             self.server.sel.modify(self.sock, selectors.EVENT_READ, self)
 
-    def on_readable(self) -> None:
+    def on_readable(self) -> bool:
+        """Take in one read's worth; False once nothing more is waiting (or the peer is gone)."""
         try:
-            data = self.sock.recv(65536)
-        except BlockingIOError:
-            return
+            data = self.sock.recv(65536, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return False
         except OSError:
             data = b""
         if not data:
             self.close("peer closed")
-            return
+            return False
         self.inbuf += data
         self.handle_input()
+        return True
 
     def read_waiting(self) -> None:
         """Take in everything already in the socket, without waiting."""
-        while not self.closed:
-            try:
-                data = self.sock.recv(65536, socket.MSG_DONTWAIT)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                data = b""
-            if not data:
-                self.close("peer closed")
-                return
-            self.inbuf += data
-            self.handle_input()
+        while not self.closed and self.on_readable():
+            pass
 
     def on_open(self) -> None:
         """Called once the connection is registered with the selector."""
