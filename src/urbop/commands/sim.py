@@ -129,22 +129,33 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
         summary = summary_dict(result, cfg)
         write_json_atomic(out / "summary.json", summary)
         if rec is not None:
-            if result.fell_off:
-                rec.event("ball fell off", {}, result.fell_off_at_s)
-            reason = (terminated["by"] or "interrupted") if result.interrupted else (
-                "fell off" if result.fell_off else "duration")
-            rec.event("stopped", {"reason": reason}, result.duration_s)
-            rec.close(summary, complete=not result.interrupted, end_reason=reason)
-            result.extra["record"] = rec.describe()
+            close_record(rec, result, summary, terminated)
     finally:
         restore()
-        if rec is not None and not rec.closed:
-            # An exception is on its way out: the record says so and stays readable.
-            import sys
-            exc = sys.exc_info()[1]
-            rec.close(complete=False, end_reason=f"error: {exc}" if exc else "error")
+        close_record_on_error(rec)
     _plot(result, cfg, out / "trajectory.png")
     return result
+
+
+def close_record(rec, result, summary: dict, terminated: dict) -> None:
+    """A simulation's record, closed at its end: why it ended (fell off, duration, Ctrl-C or
+    SIGTERM), the summary, complete unless interrupted (also for the servo rig's sim)."""
+    if result.fell_off:
+        rec.event("ball fell off", {}, result.fell_off_at_s)
+    reason = (terminated["by"] or "interrupted") if result.interrupted else (
+        "fell off" if result.fell_off else "duration")
+    rec.event("stopped", {"reason": reason}, result.duration_s)
+    rec.close(summary, complete=not result.interrupted, end_reason=reason)
+    result.extra["record"] = rec.describe()
+
+
+def close_record_on_error(rec) -> None:
+    """In a ``finally``: a record still open has an exception on its way out; the record says
+    so and stays readable."""
+    if rec is not None and not rec.closed:
+        import sys
+        exc = sys.exc_info()[1]
+        rec.close(complete=False, end_reason=f"error: {exc}" if exc else "error")
 
 
 def _open_record(cfg: Config, folder: Path):

@@ -88,6 +88,7 @@ def run_rig(args: argparse.Namespace) -> int:
 def run_rig_and_write(spec, out: Path, *, record: Path | None = None, **kw: Any):
     """Simulate the rig and write trajectory.csv, summary.json and trajectory.png into ``out``;
     with ``record``, a run record for ``urbop replay`` there (described in ``result.extra``)."""
+    from urbop.commands.sim import close_record, close_record_on_error
     from urbop.runio import CsvRowWriter, write_json_atomic
     from urbop.sim.servo_rig.loop import RIG_COLUMNS, simulate_rig
 
@@ -107,20 +108,10 @@ def run_rig_and_write(spec, out: Path, *, record: Path | None = None, **kw: Any)
         summary["interrupted"] = result.interrupted
         write_json_atomic(out / "summary.json", summary)
         if rec is not None:
-            if result.fell_off:
-                rec.event("ball fell off", {}, result.fell_off_at_s)
-            reason = (terminated["by"] or "interrupted") if result.interrupted else (
-                "fell off" if result.fell_off else "duration")
-            rec.event("stopped", {"reason": reason}, result.duration_s)
-            rec.close(summary, complete=not result.interrupted, end_reason=reason)
-            result.extra["record"] = rec.describe()
+            close_record(rec, result, summary, terminated)
     finally:
         restore()
-        if rec is not None and not rec.closed:
-            # An exception is on its way out: the record says so and stays readable.
-            import sys
-            exc = sys.exc_info()[1]
-            rec.close(complete=False, end_reason=f"error: {exc}" if exc else "error")
+        close_record_on_error(rec)
     _plot(result, spec, out / "trajectory.png")
     return result
 
