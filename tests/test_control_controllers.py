@@ -63,25 +63,39 @@ def test_mpc_conforms_to_the_interface_streamed_and_is_refused_in_move_mode():
         load_config(overrides={"control.controller": "mpc"})
 
 
-@pytest.mark.parametrize("step_deg", [0.01, 0.5, 1.5, 1.9, 2.0, 3.0])
-def test_servo_gap_turns_the_twins_servo_arm_by_the_planned_step(step_deg):
-    """servo_gap_for inverts the twin's servo arm (first-order lag, rate-clipped per axis) over
-    one period: stepping the sim's actuator with that target turns the plate by the step."""
-    from urbop.config import ActuatorConfig, LimitsConfig
+@pytest.mark.parametrize("step_deg", [0.01, 0.3, 0.8, 1.5, 3.0])
+def test_servo_gap_moves_the_twins_sent_target_by_the_planned_step(step_deg):
+    """servo_gap_for inverts the live path's servo arm as the twin has it: the streamer's
+    envelope slews the sent target towards the request and stops there, so the request is the
+    step itself (up to what the slew's rate reaches in the period); the plate then arrives
+    there the arm's lag later, without overshoot."""
+    from urbop.control.actuation import servo_arm_lag_s, servo_slew_rate_rad_s
     from urbop.sim.actuator import TiltActuator
 
-    T, tau, rate = 1 / 30, 0.05, math.radians(60.0)
+    cfg = load_config(overrides=SERVO_30)
+    T = 1 / 30
+    rate = servo_slew_rate_rad_s(cfg.actuator, cfg.limits)
     step = math.radians(step_deg)
-    gap = servo_gap_for(step, T, tau, rate)
-    assert servo_step(gap, T, tau, rate) == pytest.approx(min(step, rate * T), rel=1e-6)
-    dt = 1e-4
-    act = TiltActuator(ActuatorConfig(mode="servo", servo_rate_hz=1000.0, servo_lookahead_s=tau, latency_s=0.0),
-                   LimitsConfig(max_tilt_deg=7.0, max_tilt_rate_deg_s=60.0), dt)
-    act.tilt[0] = math.radians(1.0)
-    act.command((math.radians(1.0) + gap, 0.0))
-    for i in range(round(T / dt)):
+    gap = servo_gap_for(step, T, rate)
+    assert servo_step(gap, T, rate) == pytest.approx(min(step, rate * T), rel=1e-12)
+    dt = 5e-4
+    act = TiltActuator(cfg.actuator, cfg.limits, dt, robot=cfg.robot)
+    act.command((gap, 0.0))
+    sent, plate = [], []
+    for i in range(round(0.4 / dt)):
         act.step(i)
-    assert act.tilt[0] - math.radians(1.0) == pytest.approx(min(step, rate * T), rel=2e-3, abs=1e-6)
+        sent.append(act.sent_tilt[0])
+        plate.append(act.tilt[0])
+    n_T = round(T / dt)
+    lag = servo_arm_lag_s(cfg.actuator, cfg.robot)
+    if step_deg <= 1.5:
+        # Within what the slew reaches from rest in one period (rate and acceleration limits).
+        assert sent[n_T - 1] == pytest.approx(step, rel=1e-9)
+        assert plate[round((T + lag + 0.03) / dt)] == pytest.approx(step, rel=0.02, abs=1e-5)
+    else:
+        assert sent[n_T - 1] < step                      # the period's reach: the rest follows
+    assert max(sent) == pytest.approx(gap, rel=1e-9)     # never past the request ...
+    assert max(plate) <= gap + 1e-9                      # ... nor the plate
 
 
 def test_model_based_controllers_level_the_plate_when_the_ball_is_lost():
@@ -178,7 +192,10 @@ def test_lqr_streamed_at_30hz_settles_faster_than_at_3hz():
     r3 = over_phases({"control.controller": "lqr"}, start=(56.6, 56.6))
     r30 = over_phases({"control.controller": "lqr", **SERVO_30}, period_s=1 / 30, start=(56.6, 56.6))
     t5 = [r.metrics.settling_time_5mm_s for r in r30]
-    assert np.median(t5) <= 0.8 and max(t5) <= 0.9, t5              # measured 0.77 / 0.80 s
+    # measured 0.97 / 1.00 s on the twin's live-path servo arm (issue 14: the streamer's slew and
+    # the arm's servo filter; 0.77 / 0.80 s on the first-order lag it had before, which the
+    # live path does not do: tests/test_servo_twin.py)
+    assert np.median(t5) <= 1.0 and max(t5) <= 1.05, t5
     ss = [r.metrics.steady_state_error_mean_m for r in r30]
     assert np.median(ss) <= 0.6e-3 and max(ss) <= 0.7e-3, ss          # 0.46 / 0.52 mm
     t1_30 = [r.metrics.settling_time_1cm_s for r in r30]              # 0.68 / 0.70 s
@@ -187,15 +204,16 @@ def test_lqr_streamed_at_30hz_settles_faster_than_at_3hz():
 
 
 def test_mpc_streamed_at_30hz_settles_sooner_than_the_lqr():
-    """Streamed at 30 Hz from 8 cm along x the mpc settles a frame or more before the lqr (the
-    benchmark's median over both starts is 0.62 s, issue 14's target 0.63 s; along x alone it
-    is 0.67 s, the diagonal 0.60 s)."""
+    """Streamed at 30 Hz from 8 cm along x the mpc settles a frame or more before the lqr, on
+    the twin's live-path servo arm (the streamer's slew, then the arm's servo)."""
     rm = over_phases({"control.controller": "mpc", **SERVO_30}, period_s=1 / 30)
     rl = over_phases({"control.controller": "lqr", **SERVO_30}, period_s=1 / 30)
     assert all(not r.fell_off and r.metrics.settled for r in rm)
-    tm = [r.metrics.settling_time_1cm_s for r in rm]                    # measured 0.667 / 0.667 s
-    tl = [r.metrics.settling_time_1cm_s for r in rl]                    # 0.733 / 0.767 s
-    assert np.median(tm) <= 0.7 and max(tm) <= 0.72 and np.median(tm) < np.median(tl), (tm, tl)
+    # measured 0.733 / 0.767 s (mpc) and 0.833 / 0.867 s (lqr) on the twin's live-path servo arm;
+    # 0.667 / 0.667 and 0.733 / 0.767 s on the first-order lag it had before issue 14's change
+    tm = [r.metrics.settling_time_1cm_s for r in rm]
+    tl = [r.metrics.settling_time_1cm_s for r in rl]
+    assert np.median(tm) <= 0.75 and max(tm) <= 0.8 and np.median(tm) < np.median(tl) - 0.05, (tm, tl)
     t5 = [r.metrics.settling_time_5mm_s for r in rm]
     assert np.median(t5) <= 0.85, t5                                   # 0.73 s
     ss = [r.metrics.steady_state_error_mean_m for r in rm]

@@ -164,12 +164,14 @@ def test_bias_state_finds_a_level_error():
 
 def test_the_plan_from_the_streamers_report_is_what_the_arm_does():
     # Ask the sim's arm mid-move what it is doing, plan from that, and compare with the arm.
+    # (servo: the first-order lag the lqr and place plan with, on the twin's arm of that model;
+    # the twin's default servo arm is the live path's, see the next test.)
     for mode in ("move", "servo"):
         over = {"actuator.mode": mode, "actuator.servo_rate_hz": 30.0}
         cfg = load_config(overrides=over)
         timing = ActuatorTiming.from_config(cfg.actuator, cfg.limits)
         dt = 1e-3
-        act = TiltActuator(cfg.actuator, cfg.limits, dt)
+        act = TiltActuator(cfg.actuator, cfg.limits, dt, servo_response="lag")
         log = {}
         plan = None
         cmd_after = (math.radians(-4.0), math.radians(2.0))
@@ -192,3 +194,51 @@ def test_the_plan_from_the_streamers_report_is_what_the_arm_does():
             log[i + 1] = tuple(act.tilt)
         for i in range(121, 700, 7):
             assert plan.at(i * dt) == pytest.approx(log[i], abs=2e-4), (mode, i)
+
+
+def _slew_plan_error(hz: float, first_deg, after_deg) -> tuple[float, float]:
+    """The mpc's plan of the live servo arm (slew, then the arm's lag as a delay) against the
+    twin's live servo arm: rms and largest error (deg) over 0.58 s after a new command."""
+    from urbop.control.actuation import servo_slew_timing
+
+    cfg = load_config(overrides={"actuator.mode": "servo", "actuator.servo_rate_hz": hz})
+    timing = servo_slew_timing(ActuatorTiming.from_config(cfg.actuator, cfg.limits), cfg.actuator, cfg.limits,
+                               cfg.robot)
+    dt = 1e-3
+    act = TiltActuator(cfg.actuator, cfg.limits, dt, robot=cfg.robot)
+    log = {}
+    after = tuple(math.radians(v) for v in after_deg)
+    for i in range(800):
+        if i == 0:
+            act.command(tuple(math.radians(v) for v in first_deg))
+        if i == 120:
+            now = i * dt
+            until = act.next_pickup_s + timing.latency_s
+            plan = TiltTimeline()
+            plan.append(now, tuple(act.tilt))
+            for when, tilt in committed_knots(timing, now, tuple(act.tilt), act.last_target, act.last_taken_s, until):
+                plan.append(when, tilt)
+            for when, tilt in command_knots(timing, until, plan.at(until), after, 0.5):
+                if when > plan.last_time_s:
+                    plan.append(when, tilt)
+            act.command(after)
+        act.step(i)
+        log[i + 1] = tuple(act.tilt)
+    e = np.array([max(abs(a - b) for a, b in zip(plan.at(i * dt), log[i])) for i in range(121, 700)])
+    return math.degrees(float(np.sqrt(np.mean(e * e)))), math.degrees(float(e.max()))
+
+
+def test_the_mpcs_slew_plan_follows_the_live_servo_arm_and_where_it_does_not():
+    # Going on the same way: the slew at the rate and the lag as a delay are close (measured
+    # 0.23 / 0.99 deg rms / max at 30 Hz, 0.19 / 0.73 deg at 125 Hz).
+    for hz in (30.0, 125.0):
+        rms, worst = _slew_plan_error(hz, (3.0, 1.0), (6.0, 2.0))
+        assert rms < 0.3 and worst < 1.2, (hz, rms, worst)
+    # A reversal: the plan ignores the acceleration limit (the sent target must stop and turn,
+    # at 1500 deg/s^2 over (tick - hand-over) of each tick): 1.1 deg at 30 Hz, but 4.7 deg at
+    # 125 Hz, where the effective acceleration is (6.3 / 8)^2 of the limit. Known; it is why the
+    # mpc overshoots streamed at 125 Hz (docs/control.md).
+    rms, worst = _slew_plan_error(30.0, (6.0, -3.0), (-4.0, 2.0))
+    assert worst < 1.3, (rms, worst)
+    rms, worst = _slew_plan_error(125.0, (6.0, -3.0), (-4.0, 2.0))
+    assert worst < 6.0, (rms, worst)

@@ -88,7 +88,9 @@ def simulate_targets(targets, mode, period, move_or_tau, latency, dt=1e-4):
     else:
         over.update({"actuator.servo_rate_hz": 1 / period, "actuator.servo_lookahead_s": move_or_tau})
     cfg = load_config(overrides=over)
-    act = TiltActuator(cfg.actuator, cfg.limits, dt)
+    # servo: the first-order lag that servo_model discretises (the twin's default servo arm is
+    # the live path's, tests/test_servo_twin.py)
+    act = TiltActuator(cfg.actuator, cfg.limits, dt, servo_response="lag")
     per = round(period / dt)
     x = v = 0.0
     out = []

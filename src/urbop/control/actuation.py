@@ -17,15 +17,49 @@ and :func:`command_knots` the motion a new command starts then, as piecewise-lin
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
-from urbop.config import ActuatorConfig, LimitsConfig
+from urbop.config import ActuatorConfig, LimitsConfig, RobotConfig
 
 XY = tuple[float, float]
 Knot = tuple[float, XY]
 
 SERVO_PLAN_STEP_S = 0.002   # the servo lag is planned in steps this long
+
+# -- the live path's servo arm (what the twin's servo actuator does, urbop.sim.actuator) -------
+SERVO_RESPONSES = ("live", "lag")
+SERVO_T_MAX_S = 0.008       # the servoj time the streamer sends: min(tick, this) (urbop.robot.streamer)
+# The live streamer judges each servo step over the time since the previous command was handed to
+# ur_rtde's worker process (never more than a tick): a tick less that hand-over. Its rate-limited
+# steps on the virtual UR3e are 6.7-7.0 ms of rate per 8 ms tick without jitter, and less with it:
+# 1.7 ms fits three live runs best (urbop.experiments.servo_twin, machine load about 10). So the
+# sent target slews at (tick - hand-over) / tick of the rate limit: about 47 deg/s of 60 at 125 Hz.
+STREAM_HANDOVER_S = 0.0017
+
+
+def servo_filter_w(lookahead_s: float, gain: float) -> float:
+    """The virtual UR3e's servo filter frequency (rad/s) for a servoL lookahead and gain, each
+    clamped to servoL's range as the arm clamps them (:class:`urbop.sim.vurc.arm.Servo`)."""
+    lookahead = min(max(lookahead_s, 0.03), 0.2)
+    return (2.0 / lookahead) * math.sqrt(min(max(gain, 100.0), 2000.0) / 300.0)
+
+
+def servo_arm_lag_s(actuator: ActuatorConfig, robot: RobotConfig = RobotConfig()) -> float:
+    """How far the plate lags the sent servo target on a ramp (s): the transport
+    (``servo_transport_s``), the set-point's ramp over the servoj time, and the servo filter's
+    ``2 / w`` (about 34 ms at 125 Hz with the defaults)."""
+    tick = 1.0 / actuator.servo_rate_hz
+    return (actuator.servo_transport_s + min(tick, SERVO_T_MAX_S)
+            + 2.0 / servo_filter_w(actuator.servo_lookahead_s, robot.servo_gain))
+
+
+def servo_slew_rate_rad_s(actuator: ActuatorConfig, limits: LimitsConfig) -> float:
+    """The rate the live streamer slews the sent target at (rad/s, the tilt vector's): the rate
+    limit over (tick - hand-over) per tick, see :data:`STREAM_HANDOVER_S`."""
+    tick = 1.0 / actuator.servo_rate_hz
+    return math.radians(limits.max_tilt_rate_deg_s) * max(0.0, tick - STREAM_HANDOVER_S) / tick
 
 
 @dataclass(frozen=True)
@@ -37,6 +71,10 @@ class ActuatorTiming:
     lookahead_s: float        # servo mode: first-order time constant
     max_rate_rad_s: float
     max_tilt_rad: float
+    # servo mode: False, a first-order lag of ``lookahead_s`` (the lqr's and place's model);
+    # True, the live path's arm: the sent target slews at ``max_rate_rad_s`` towards the target
+    # and the plate follows it ``latency_s`` later (:func:`servo_slew_timing`; the mpc's model)
+    servo_slew: bool = False
 
     @classmethod
     def from_config(cls, actuator: ActuatorConfig, limits: LimitsConfig) -> "ActuatorTiming":
@@ -49,9 +87,22 @@ class ActuatorTiming:
         d = {"mode": self.mode, "period_s": self.period_s, "latency_s": self.latency_s}
         if self.mode == "move":
             d["move_time_s"] = self.move_time_s
+        elif self.servo_slew:
+            d["servo_model"] = "the sent target slews at the rate, the plate follows it latency_s later"
+            d["slew_rate_rad_s"] = self.max_rate_rad_s
         else:
             d["lookahead_s"] = self.lookahead_s
         return d
+
+
+def servo_slew_timing(timing: ActuatorTiming, actuator: ActuatorConfig, limits: LimitsConfig,
+                      robot: RobotConfig) -> ActuatorTiming:
+    """The live path's servo arm as the controller models it: the streamer slews the sent target
+    towards the newest request at :func:`servo_slew_rate_rad_s`, and the plate follows the sent
+    target :func:`servo_arm_lag_s` later (the arm's transport, set-point ramp and filter taken
+    as a delay, exact on ramps)."""
+    return dataclasses.replace(timing, latency_s=servo_arm_lag_s(actuator, robot),
+                               max_rate_rad_s=servo_slew_rate_rad_s(actuator, limits), servo_slew=True)
 
 
 def _clamp(t: XY, lim: float) -> XY:
@@ -85,6 +136,14 @@ def _ramp_knots(t0: float, start: XY, target: XY, timing: ActuatorTiming) -> lis
             dur = max(dur, abs(target[a] - start[a]) / timing.max_rate_rad_s)
         d.append(dur)
     return _linear_knots(t0, start, target, (d[0], d[1]))
+
+
+def _slew_knots(t0: float, start: XY, target: XY, timing: ActuatorTiming) -> list[Knot]:
+    """The live streamer's slew from ``start`` at ``t0``: along the straight line at the tilt
+    vector's rate (both axes arrive together), as its envelope moves the sent target."""
+    dist = math.hypot(target[0] - start[0], target[1] - start[1])
+    dur = dist / timing.max_rate_rad_s if timing.max_rate_rad_s > 0 else 0.0
+    return [(t0 + dur, target)]
 
 
 def _lag_knots(t0: float, start: XY, target: XY, t_end: float, timing: ActuatorTiming) -> list[Knot]:
@@ -134,6 +193,11 @@ def committed_knots(timing: ActuatorTiming, now_s: float, applied: XY, target: X
                     rest = max(rest, abs(target[a] - applied[a]) / timing.max_rate_rad_s)
                 d.append(rest)
             knots.extend(k for k in _linear_knots(now_s, applied, target, (d[0], d[1])) if k[0] > now_s)
+    elif timing.servo_slew:
+        # The streamer has been slewing the sent target towards this target since it first took
+        # it (a frame ago or more: it takes it again every tick); the plate, latency behind the
+        # sent target, goes on towards it at the rate from where it is.
+        knots.extend(_slew_knots(now_s, applied, target, timing))
     else:
         t0 = max(now_s, start)
         if t0 > now_s:
@@ -152,4 +216,6 @@ def command_knots(timing: ActuatorTiming, start_s: float, from_tilt: XY, command
     cmd = _clamp(command, timing.max_tilt_rad)
     if timing.mode == "move":
         return _ramp_knots(start_s, from_tilt, cmd, timing)
+    if timing.servo_slew:
+        return _slew_knots(start_s, from_tilt, cmd, timing)
     return _lag_knots(start_s, from_tilt, cmd, start_s + horizon_s, timing)

@@ -125,6 +125,11 @@ def make_controller(cfg: Config) -> BallController:
         # A new command comes once per camera frame, whatever the servo rate: design and plan
         # at the frame period (a 1 s plan at 125 Hz would be 125 moves, ~30 ms per frame).
         timing = dataclasses.replace(timing, period_s=1.0 / cfg.camera.fps)
+    if c.controller == "mpc":
+        # The mpc plans the live path's servo arm: the streamer's slew, the arm's lag behind it.
+        from urbop.control.actuation import servo_slew_timing
+
+        timing = servo_slew_timing(timing, cfg.actuator, cfg.limits, cfg.robot)
     poles = tuple(c.place_poles_per_s)
     if c.controller == "place" and (any(p >= 0 for p in poles) or poles[0] == poles[1]):
         raise ConfigError(f"'control.place_poles_per_s' = {list(poles)}: expected two different "

@@ -263,46 +263,23 @@ def unit_move_response(b: float, timing: ActuatorTiming, lead_s: float) -> tuple
 
 
 
-def servo_step(gap: float, period_s: float, lookahead_s: float, max_rate: float) -> float:
-    """How far the servo arm turns in ``period_s`` towards a target ``gap`` away (rad): a
-    first-order lag of time constant ``lookahead_s`` whose rate is clipped at ``max_rate``
-    (the twin's servo behaviour): at its rate limit while the gap exceeds ``max_rate x
-    lookahead``, then the exponential approach."""
+def servo_step(gap: float, period_s: float, max_rate: float) -> float:
+    """How far the live path's sent servo target moves in ``period_s`` towards a request ``gap``
+    away (rad): the streamer slews it at ``max_rate`` and stops at the request (the plate
+    follows the sent target the arm's lag later, :func:`urbop.control.actuation.servo_arm_lag_s`)."""
     g = abs(gap)
-    if lookahead_s <= 0:
-        moved = g if max_rate <= 0 else min(g, max_rate * period_s)
-    elif max_rate <= 0 or g <= max_rate * lookahead_s:
-        moved = g * (1.0 - math.exp(-period_s / lookahead_s))
-    else:
-        t_sat = (g - max_rate * lookahead_s) / max_rate
-        if t_sat >= period_s:
-            moved = max_rate * period_s
-        else:
-            moved = max_rate * t_sat + max_rate * lookahead_s * (1.0 - math.exp(-(period_s - t_sat) / lookahead_s))
+    moved = g if max_rate <= 0 else min(g, max_rate * period_s)
     return math.copysign(moved, gap)
 
 
-def servo_gap_for(step: float, period_s: float, lookahead_s: float, max_rate: float) -> float:
-    """The target gap (rad) that turns the servo arm by ``step`` in ``period_s``: the inverse
-    of :func:`servo_step` (monotone), by bisection. A step the rate limit cannot make in one
-    period gets the gap that makes it turn at its limit the whole period."""
-    s = abs(step)
-    if s == 0.0:
-        return 0.0
-    if max_rate > 0 and s >= max_rate * period_s:
-        return math.copysign(max_rate * (period_s + lookahead_s), step)
-    lo, hi = 0.0, s
-    while servo_step(hi, period_s, lookahead_s, max_rate) < s:
-        hi *= 2.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if servo_step(mid, period_s, lookahead_s, max_rate) < s:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-10:
-            break
-    return math.copysign(0.5 * (lo + hi), step)
+def servo_gap_for(step: float, period_s: float, max_rate: float) -> float:
+    """The request (rad from the sent target) that moves the sent target by ``step`` in
+    ``period_s``: the step itself, the inverse of :func:`servo_step` where it is reachable (a
+    request further off would carry the slew on past the plan); a step beyond the rate's reach
+    gets the reach, which keeps the slew at its rate the whole period."""
+    if max_rate <= 0:
+        return step
+    return math.copysign(min(abs(step), max_rate * period_s), step)
 
 
 # -- run time ------------------------------------------------------------------------------
@@ -338,8 +315,10 @@ class StateFeedbackController:
             # The plan's decision is the tilt at the end of each period, reached by a ramp from
             # where it is (a move of one period, no delay: the state is predicted to the
             # instant the command takes effect); the rate limit is |u_i - u_(i-1)| <= rate T,
-            # exact, and the command sent is the target that makes the servo arm (its lag and
-            # rate limit, :func:`servo_gap_for`) turn that far in the period.
+            # with the rate the live streamer slews its sent target at, and the command sent is
+            # the request that moves the sent target that far in the period (:func:`servo_gap_for`);
+            # the plate follows the sent target the arm's lag later (``timing.latency_s``, see
+            # :func:`urbop.control.actuation.servo_slew_timing`).
             T = timing.period_s
             ramp = dataclasses.replace(timing, mode="move", move_time_s=T, latency_s=0.0)
             self.design = lqr_design(move_model(b, T, T, 0.0), *lqr_weights)
@@ -542,8 +521,7 @@ class StateFeedbackController:
             z = np.array([st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a], u_from[a] - ff[a]])
             u = ff[a] + self.constrained.first_move(z, -self.max_tilt - ff[a], self.max_tilt - ff[a],
                                                     decel[a], self.est_cfg.rolling_speed_mps)
-            gap = servo_gap_for((u - u_from[a]) * hold / T, hold, self.timing.lookahead_s,
-                                self.timing.max_rate_rad_s)
+            gap = servo_gap_for((u - u_from[a]) * hold / T, hold, self.timing.max_rate_rad_s)
             cmd.append(u_from[a] + gap)
         return (cmd[0], cmd[1])
 

@@ -11,8 +11,10 @@ What is the same as the per-trial simulator, operation for operation where it ma
 * **plant**: :func:`urbop.sim.plant.step` (rolling resistance with stiction and stopping within
   a step, the centrifugal term of the turning plate, a level error the ball feels and the camera
   does not), ended for a trial when it leaves the plate;
-* **actuator**: :class:`urbop.sim.actuator.TiltActuator` in move and servo mode (pick-ups every
-  period from the trial's phase, latency, constant-rate moves, tilt and rate limits);
+* **actuator**: :class:`urbop.sim.actuator.TiltActuator` in move mode (pick-ups every period
+  from the trial's phase, latency, constant-rate moves, tilt and rate limits); servo mode, whose
+  twin is the live streamer's envelope and the arm's servo filter, runs per trial
+  (:func:`supported`);
 * **measurement model**: the exact silhouette centre of the ball through the calibration, plus
   Gaussian pixel noise mapped through the inverse calibration, plus plate-metre noise. The maps
   ``to_plate(to_pixel(x, y))`` and its pixel Jacobian are tabulated once per calibration on a
@@ -134,6 +136,10 @@ def supported(cfg: Config) -> str | None:
         return "rendering (sim.render = true) needs the per-trial simulator"
     if cfg.control.setpoint != "point":
         return f"set-point {cfg.control.setpoint!r}: the batch twin holds a fixed point"
+    if cfg.actuator.mode == "servo":
+        # The twin's servo arm is the live path's (the streamer's envelope, the arm's servo
+        # filter: urbop.sim.actuator); the batch twin has only the older first-order lag.
+        return "servo mode (the live path's streamer and servo arm) needs the per-trial simulator"
     from urbop.sim.truth import twin_truth
 
     a, dt = cfg.actuator, cfg.sim.physics_dt_s

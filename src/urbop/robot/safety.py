@@ -108,11 +108,13 @@ def _braking_rate(distance: float, a_dt: float, dt: float) -> float:
 class SafetyEnvelope:
     """Stateful (it remembers the last tilt and rate it let through)."""
 
-    def __init__(self, limits: EnvelopeLimits, geometry: PlateGeometry,
+    def __init__(self, limits: EnvelopeLimits, geometry: PlateGeometry | None,
                  initial_tilt_rad: tuple[float, float] = (0.0, 0.0)) -> None:
+        # geometry None: the tilt shaping alone (:meth:`shape`), no poses (the twin's servo
+        # actuator shapes its targets exactly as the streamer does).
         self.limits = limits
         self.geometry = geometry
-        self._home = geometry.home_tcp_pose[:3].copy()
+        self._home = None if geometry is None else geometry.home_tcp_pose[:3].copy()
         self.tilt = (float(initial_tilt_rad[0]), float(initial_tilt_rad[1]))
         self.rate = (0.0, 0.0)
         self._last_target = self.tilt
@@ -184,11 +186,15 @@ class SafetyEnvelope:
 
     def pose(self, tilt_rad: tuple[float, float]) -> Pose6:
         """The TCP pose for a (shaped) tilt, checked; raises SafetyError if it is outside."""
+        if self.geometry is None:
+            raise SafetyError("this envelope has no plate geometry: it shapes tilts only")
         pose = self.geometry.tcp_pose(tilt_rad[0], tilt_rad[1])
         self.check_pose(pose)
         return pose
 
     def check_pose(self, pose: Pose6) -> None:
+        if self._home is None:
+            raise SafetyError("this envelope has no plate geometry: it shapes tilts only")
         p = np.asarray(pose, dtype=np.float64)
         if p.shape != (6,) or not np.all(np.isfinite(p)):
             raise SafetyError(f"refusing a pose that is not 6 finite numbers: {p.tolist()}")

@@ -14,7 +14,6 @@ mapped to the plate through the calibration.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from urbop.control.controller import BallController, Measurement, make_controlle
 from urbop.control.metrics import RunMetrics, run_metrics
 from urbop.loop.step import SENT_TO_ACTUATOR, LoopStep
 from urbop.sim import plant
-from urbop.sim.actuator import TiltActuator
+from urbop.sim.actuator import TiltActuator, twin_actuator
 from urbop.loop.schema import sim_row
 from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
 from urbop.sim.truth import TwinTruth, phase_from_seed, pickup_period_s, twin_truth
@@ -92,8 +91,7 @@ def simulate(cfg: Config, *, controller: BallController | None = None,
     path = make_setpoint_from(cfg)
     ctrl.reset()
     # The arm's true latency; the controller keeps the nominal one.
-    actuator = TiltActuator(dataclasses.replace(cfg.actuator, latency_s=truth.arm_latency_s), cfg.limits, dt,
-                            phase_s=actuator_phase_s)
+    actuator = twin_actuator(cfg, truth.arm_latency_s, dt, phase_s=actuator_phase_s)
     camera = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=sim.seed) if sim.render else None
     detector = None
     if camera is not None:

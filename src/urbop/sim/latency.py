@@ -19,7 +19,7 @@ import numpy as np
 
 from urbop.config import Config
 from urbop.sim import plant
-from urbop.sim.actuator import TiltActuator
+from urbop.sim.actuator import twin_actuator
 from urbop.sim.camera import synthetic_calibration
 from urbop.sim.truth import twin_truth
 
@@ -50,7 +50,7 @@ def run_twin_experiment(cfg: Config, *, tilt_rad: float, trials: int = 4, rest_s
     rng = np.random.default_rng(cfg.sim.seed if seed is None else seed)
     params = truth.plant_params(cfg)
     cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
-    actuator = TiltActuator(dataclasses.replace(cfg.actuator, latency_s=truth.arm_latency_s), cfg.limits, dt)
+    actuator = twin_actuator(cfg, truth.arm_latency_s, dt)
     period = 1.0 / (cfg.actuator.rate_hz if cfg.actuator.mode == "move" else cfg.actuator.servo_rate_hz)
     frame_steps = 1.0 / (cfg.camera.fps * dt)
     lat_steps = int(round(truth.camera_latency_s / dt))

@@ -1,0 +1,34 @@
+"""The twin's servo arm is the live path's: one tilt sequence through ``urbop sim``'s actuator
+and through the live streamer + ur_rtde + the virtual UR3e (real time, loopback). The plate
+tilt compared is the arm's reported pose, what the ball follows in ``urbop run --sim``."""
+
+from __future__ import annotations
+
+import pytest
+
+from urbop.config import load_config
+from urbop.experiments.servo_twin import compare, live_servo_run, tilt_sequence, twin_servo_run
+from urbop.sim.vurc.launcher import VurcProcess
+
+
+@pytest.mark.realtime
+def test_the_twins_servo_arm_follows_the_live_streamer_and_virtual_arm():
+    cfg = load_config(overrides={"actuator.mode": "servo"})
+    with VurcProcess(host="auto") as v:
+        rec = live_servo_run(cfg, v.host, tilt_sequence())
+    assert len(rec.t_s) > 400                     # ~4.9 s of 125 Hz ticks
+    skip = (rec.t_s - rec.grid_t0_s) > 0.05
+    tilt, sent = twin_servo_run(cfg, rec)
+    old_tilt, _ = twin_servo_run(cfg, rec, servo_response="lag")
+    plate = compare(tilt, rec.applied, skip)
+    target = compare(sent, rec.sent, skip)
+    before = compare(old_tilt, rec.applied, skip)
+    msg = f"plate {plate}, sent {target}, old lag model {before}, {rec.realtime}"
+    # Tolerance (the sequence swings the plate 2 deg rms, 5 deg steps at the rate limit): the
+    # live streamer's rate depends on its tick jitter, so a loaded machine moves it by a few
+    # tenths of a degree; three runs at load 10 gave 0.12-0.30 deg rms (the old first-order lag
+    # model: 0.76-0.88 deg).
+    assert plate.rms_deg < 0.4, msg
+    assert target.rms_deg < 0.4, msg
+    assert plate.rms_deg < 0.5 * before.rms_deg, msg
+    assert plate.p95_deg < 1.0, msg
