@@ -144,7 +144,7 @@ class ActuatorConfig:
     servo_rate_hz: float = _f(125.0, lo=1.0, hi=1000.0)  # servo mode stream rate
     servo_lookahead_s: float = _f(0.05, lo=0.0, hi=1.0)  # servo mode tracking time constant
     latency_s: float = _f(0.02, lo=0.0, hi=1.0)          # target pick-up to the plate moving
-    servo_transport_s: float = _f(0.007, lo=0.0, hi=1.0) # servo mode, the twin: sent target to the arm's servo
+    servo_transport_s: float = _f(0.007, lo=0.0, hi=1.0) # servo mode: sent target to the arm's servo (twin, mpc)
 
 
 @dataclass(frozen=True)

@@ -91,9 +91,9 @@ def _run(args: argparse.Namespace) -> int:
                           "would be ignored (drop it)")
     _check_mismatch(cfg, args.sim)
     if cfg.control.controller == "mpc":
-        # Its servo targets assume the simulated actuator (lag, then the tilt's rate clipped); the
-        # live streamer instead slews the sent target at the rate limit before the arm's lag, and
-        # there the mpc oscillates (run --sim: +-10 mm, never within 5 mm). See docs/control.md.
+        # It plans the live path's servo arm (the twin has it since issue 14), but at the default
+        # 125 Hz it still overshoots in `urbop sim` (18 mm) and oscillates live (run --sim: about
+        # +-25 mm, never within 5 mm, where the lqr settles): see docs/control.md.
         raise ConfigError("--controller mpc is for 'urbop sim' only: on the live path (run, run --sim) it "
                           "oscillates; use lqr")
     out = args.out or default_out("run-sim" if args.sim else "run")
