@@ -138,14 +138,6 @@ def _ramp_knots(t0: float, start: XY, target: XY, timing: ActuatorTiming) -> lis
     return _linear_knots(t0, start, target, (d[0], d[1]))
 
 
-def _slew_knots(t0: float, start: XY, target: XY, timing: ActuatorTiming) -> list[Knot]:
-    """The live streamer's slew from ``start`` at ``t0``: along the straight line at the tilt
-    vector's rate (both axes arrive together), as its envelope moves the sent target."""
-    dist = math.hypot(target[0] - start[0], target[1] - start[1])
-    dur = dist / timing.max_rate_rad_s if timing.max_rate_rad_s > 0 else 0.0
-    return [(t0 + dur, target)]
-
-
 def _lag_knots(t0: float, start: XY, target: XY, t_end: float, timing: ActuatorTiming) -> list[Knot]:
     """Servo tracking from ``start`` at ``t0`` towards ``target`` until ``t_end``."""
     out: list[Knot] = []
@@ -197,7 +189,9 @@ def committed_knots(timing: ActuatorTiming, now_s: float, applied: XY, target: X
         # The streamer has been slewing the sent target towards this target since it first took
         # it (a frame ago or more: it takes it again every tick); the plate, latency behind the
         # sent target, goes on towards it at the rate from where it is.
-        knots.extend(_slew_knots(now_s, applied, target, timing))
+        # (Per axis at the slew's rate: the streamer's straight line at the vector's rate was
+        # tried and did worse in the 30 Hz benchmark, 1 cm worst 1.20 s instead of 0.73 s.)
+        knots.extend(_ramp_knots(now_s, applied, target, dataclasses.replace(timing, move_time_s=0.0)))
     else:
         t0 = max(now_s, start)
         if t0 > now_s:
@@ -217,5 +211,5 @@ def command_knots(timing: ActuatorTiming, start_s: float, from_tilt: XY, command
     if timing.mode == "move":
         return _ramp_knots(start_s, from_tilt, cmd, timing)
     if timing.servo_slew:
-        return _slew_knots(start_s, from_tilt, cmd, timing)
+        return _ramp_knots(start_s, from_tilt, cmd, dataclasses.replace(timing, move_time_s=0.0))
     return _lag_knots(start_s, from_tilt, cmd, start_s + horizon_s, timing)
