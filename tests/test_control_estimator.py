@@ -229,17 +229,18 @@ def _slew_plan_error(hz: float, first_deg, after_deg) -> tuple[float, float]:
 
 
 def test_the_mpcs_slew_plan_follows_the_live_servo_arm_and_where_it_does_not():
-    # Going on the same way: the slew at the rate and the lag as a delay are close (measured
-    # 0.22 / 0.99 deg rms / max at 30 Hz, 0.24 / 0.84 deg at 125 Hz).
-    for hz in (30.0, 125.0):
-        rms, worst = _slew_plan_error(hz, (3.0, 1.0), (6.0, 2.0))
-        assert rms < 0.3 and worst < 1.2, (hz, rms, worst)
-    # A reversal along a diagonal: the plan ignores the acceleration limit (the sent target must
-    # stop and turn, at 1500 deg/s^2 over (tick - hand-over) of each tick) and slews each axis at
-    # the full rate where the streamer shares it along the straight line: measured 1.24 / 3.21 deg
-    # at 30 Hz, 2.10 / 4.16 deg at 125 Hz. Known (docs/control.md); it is why the mpc overshoots
-    # streamed at 125 Hz.
-    rms, worst = _slew_plan_error(30.0, (6.0, -3.0), (-4.0, 2.0))
-    assert worst < 3.5, (rms, worst)
+    # The slew at the rate and the lag as a delay (the arm's, and the acceleration's at the start
+    # of a slew, servo_accel_lag_s) against the twin's plate. Going on the same way: measured
+    # 0.15 / 0.57 deg rms / max at 125 Hz, 0.31 / 1.15 deg at 30 Hz.
+    rms, worst = _slew_plan_error(125.0, (3.0, 1.0), (6.0, 2.0))
+    assert rms < 0.2 and worst < 0.8, (rms, worst)
+    rms, worst = _slew_plan_error(30.0, (3.0, 1.0), (6.0, 2.0))
+    assert rms < 0.4 and worst < 1.4, (rms, worst)
+    # A reversal along a diagonal: the plan slews each axis at the full rate where the streamer
+    # shares it along the straight line, and turns at once where the sent target must stop and
+    # turn under the acceleration limit: measured 1.64 / 3.25 deg at 125 Hz, 1.12 / 3.01 deg at
+    # 30 Hz. Known (docs/control.md).
     rms, worst = _slew_plan_error(125.0, (6.0, -3.0), (-4.0, 2.0))
-    assert worst < 4.5, (rms, worst)
+    assert rms < 1.9 and worst < 3.6, (rms, worst)
+    rms, worst = _slew_plan_error(30.0, (6.0, -3.0), (-4.0, 2.0))
+    assert rms < 1.3 and worst < 3.4, (rms, worst)

@@ -91,11 +91,11 @@ def _run(args: argparse.Namespace) -> int:
                           "would be ignored (drop it)")
     _check_mismatch(cfg, args.sim)
     if cfg.control.controller == "mpc":
-        # It plans the live path's servo arm (the twin has it since issue 14), but at the default
-        # 125 Hz it still overshoots in `urbop sim` (18 mm) and oscillates live (run --sim: about
-        # +-25 mm, never within 5 mm, where the lqr settles): see docs/control.md.
-        raise ConfigError("--controller mpc is for 'urbop sim' only: on the live path (run, run --sim) it "
-                          "oscillates; use lqr")
+        # It plans the live path's servo arm (the twin has it since issue 14) and settles in the
+        # twin at 125 Hz, but the live runs so far (a loaded machine, frames dropped) are too few
+        # to show it settles no worse than the lqr there: see docs/control.md.
+        raise ConfigError("--controller mpc is for 'urbop sim' only: on the live path (run, run --sim) it is "
+                          "not yet shown to settle as well as the lqr; use lqr")
     out = args.out or default_out("run-sim" if args.sim else "run")
     check_outputs(out, OUTPUTS, args, record=getattr(args, "record", None), command="run")
     out.mkdir(parents=True, exist_ok=True)

@@ -95,14 +95,35 @@ class ActuatorTiming:
         return d
 
 
+def servo_accel_lag_s(actuator: ActuatorConfig, limits: LimitsConfig) -> float:
+    """How far the streamer's sent target falls behind a slew at the full rate while it gets up
+    to that rate (s): each tick's rate grows by at most the acceleration limit times the tick's
+    judged time (tick - hand-over), so tick k is (1 - v_k / v_max) of a full step short. 21 ms at
+    125 Hz (7 ticks to full rate), 7 ms at 30 Hz (two)."""
+    tick = 1.0 / actuator.servo_rate_hz
+    judged = max(1e-9, tick - STREAM_HANDOVER_S)
+    v_max = math.radians(limits.max_tilt_rate_deg_s)
+    dv = math.radians(limits.max_tilt_accel_deg_s2) * judged
+    if dv <= 0:
+        return 0.0
+    lag, k = 0.0, 1
+    while k * dv < v_max:
+        lag += (1.0 - k * dv / v_max) * tick
+        k += 1
+    return lag
+
+
 def servo_slew_timing(timing: ActuatorTiming, actuator: ActuatorConfig, limits: LimitsConfig,
                       robot: RobotConfig) -> ActuatorTiming:
     """The live path's servo arm as the controller models it: the streamer slews the sent target
     towards the newest request at :func:`servo_slew_rate_rad_s`, and the plate follows the sent
     target :func:`servo_arm_lag_s` later (the arm's transport, set-point ramp and filter taken
-    as a delay, exact on ramps)."""
-    return dataclasses.replace(timing, latency_s=servo_arm_lag_s(actuator, robot),
-                               max_rate_rad_s=servo_slew_rate_rad_s(actuator, limits), servo_slew=True)
+    as a delay, exact on ramps), plus the lag the acceleration limit puts on the start of each
+    slew (:func:`servo_accel_lag_s`)."""
+    rate = servo_slew_rate_rad_s(actuator, limits)
+    start_lag = servo_accel_lag_s(actuator, limits)
+    return dataclasses.replace(timing, latency_s=servo_arm_lag_s(actuator, robot) + start_lag,
+                               max_rate_rad_s=rate, servo_slew=True)
 
 
 def _clamp(t: XY, lim: float) -> XY:
