@@ -37,6 +37,17 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
+def browser_executable(chromium: str, nice: int, tmp: str) -> str:
+    """``chromium`` itself, or (``nice`` > 0) a wrapper in ``tmp`` that execs it under
+    ``nice -n NICE``: a browser started at a lower priority, as a person may start theirs."""
+    if nice <= 0:
+        return chromium
+    wrapper = Path(tmp) / f"chromium-nice{nice}"
+    wrapper.write_text(f'#!/bin/sh\nexec nice -n {int(nice)} {chromium} "$@"\n')
+    wrapper.chmod(0o755)
+    return str(wrapper)
+
+
 def _tree_cpu_s(root: int, exclude: int | None = None) -> float:
     """CPU seconds (user + system) of the live descendants of ``root`` (not of ``exclude``):
     the browser and playwright's driver, here."""

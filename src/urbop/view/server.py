@@ -1,7 +1,7 @@
 """The live view's HTTP server: aiohttp on a loopback address, in a thread of its own.
 
 It serves the page (``static/``, shipped with the package), a WebSocket ``/ws`` that pushes
-the feed's news about 15 times a second and the newest camera frame as a downscaled JPEG
+the feed's news about 10 times a second and the newest camera frame as a downscaled JPEG
 whenever the page has acknowledged the previous one (so a slow page gets fewer frames, never a
 queue), ``/stats.json`` (what was sent, dropped, and the page latency), and ``POST /stop``, the
 only request that changes anything: it ends the run through the same path as Ctrl-C. Frames
@@ -28,9 +28,11 @@ from urbop.errors import ConfigError
 from urbop.view.feed import ViewFeed
 
 FRAME_MAX_WIDTH_PX = 640      # the page's picture (downscaled from the camera's)
-FRAME_MAX_FPS = 15.0
-JPEG_QUALITY = 75
-UPDATE_HZ = 15.0
+# 10 frames and 10 updates a second (the issue allows up to 15 fps): the browser's decoding and
+# drawing are the view's cost to a loop on the same machine (benchmarks/view_page.py).
+FRAME_MAX_FPS = 10.0
+JPEG_QUALITY = 70
+UPDATE_HZ = 10.0
 ACK_TIMEOUT_S = 2.0           # a page that never acknowledges still gets a frame this often
 STATIC_FILES = {"index.html": "text/html", "app.js": "application/javascript",
                 "plot.js": "application/javascript", "style.css": "text/css"}
@@ -258,8 +260,8 @@ class ViewServer:
             next_update = 0.0
             while not ws.closed and not read_task.done():
                 # Woken by a new frame, by the page's "drawn", or when the next update is due: a
-                # frame goes out as soon as the page is ready for it (at most 15 a second); the
-                # other news about 15 times a second.
+                # frame goes out as soon as the page is ready for it (at most FRAME_MAX_FPS a
+                # second); the other news UPDATE_HZ times a second.
                 now = time.monotonic()
                 latest = self.feed.latest_frame()
                 ready = (latest is not None and latest[0] != client["sent_seq"]

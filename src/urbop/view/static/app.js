@@ -4,7 +4,8 @@
 "use strict";
 (() => {
   const $ = (id) => document.getElementById(id);
-  const view = window.urbopView = { framesShown: 0, samples: 0, lastT: null, outcome: null, kind: "", meta: {} };
+  const view = window.urbopView = { framesShown: 0, samples: 0, lastT: null, outcome: null, kind: "", meta: {},
+    chartDraws: 0, stateUpdates: 0, updates: 0 };
   const deg = 180 / Math.PI;
   let pos, tilt, plate, heat, pendingFrame = null, sweepRows = [], sweepInfo = null, meta = {};
 
@@ -29,43 +30,73 @@
     }
   }
 
+  // A frame is decoded off the main thread (createImageBitmap) and drawn on the next animation
+  // frame, with whatever else is due; "drawn" goes back from there (the paint follows in the
+  // same frame), and only then does the server send the next frame.
+  let frameToDraw = null, detText = "", frameText = "";
   function drawFrame(info, blob) {
     createImageBitmap(blob).then((bmp) => {
-      const c = $("camera"), g = c.getContext("2d");
-      if (c.width !== bmp.width || c.height !== bmp.height) { c.width = bmp.width; c.height = bmp.height; }
-      g.drawImage(bmp, 0, 0);
-      const o = info.overlay || {}, s = info.scale || 1, det = $("det");
-      if (o.found && o.u_px !== null) {
-        g.strokeStyle = "#22d3ee"; g.lineWidth = 2;
-        g.beginPath(); g.arc(o.u_px * s, o.v_px * s, Math.max(2, (o.r_px || 0) * s), 0, 2 * Math.PI); g.stroke();
-        g.strokeStyle = "#f43f5e";
-        g.beginPath(); g.moveTo(o.u_px * s - 6, o.v_px * s); g.lineTo(o.u_px * s + 6, o.v_px * s);
-        g.moveTo(o.u_px * s, o.v_px * s - 6); g.lineTo(o.u_px * s, o.v_px * s + 6); g.stroke();
-        det.textContent = `found: centre (${o.u_px.toFixed(1)}, ${o.v_px.toFixed(1)}) px, radius ${(o.r_px || 0).toFixed(1)} px`;
-        det.className = "det found";
-      } else if (o.found === false) {
-        det.textContent = `not found: ${o.reason || "no reason given"}`; det.className = "det missing";
-      } else { det.textContent = "no detection for this frame"; det.className = "det"; }
-      $("frame-info").textContent = `${info.width_px}x${info.height_px} shown at ${bmp.width}x${bmp.height}, frame ${info.seq}`;
-      bmp.close();
-      view.framesShown++;
-      c.dataset.frames = String(view.framesShown);
-      requestAnimationFrame(() => send({ type: "drawn", seq: info.seq }));
+      // (A frame not drawn yet, in a hidden page, is replaced unacknowledged: the server then
+      // sends one every ACK_TIMEOUT_S only.)
+      if (frameToDraw) frameToDraw.bmp.close();
+      frameToDraw = { info, bmp };
+      schedule();
     }).catch(() => send({ type: "drawn", seq: info.seq }));
+  }
+  function paintFrame(info, bmp) {
+    const c = $("camera"), g = c.getContext("2d");
+    if (c.width !== bmp.width || c.height !== bmp.height) { c.width = bmp.width; c.height = bmp.height; }
+    g.drawImage(bmp, 0, 0);
+    const o = info.overlay || {}, s = info.scale || 1;
+    if (o.found && o.u_px !== null) {
+      g.strokeStyle = "#22d3ee"; g.lineWidth = 2;
+      g.beginPath(); g.arc(o.u_px * s, o.v_px * s, Math.max(2, (o.r_px || 0) * s), 0, 2 * Math.PI); g.stroke();
+      g.strokeStyle = "#f43f5e";
+      g.beginPath(); g.moveTo(o.u_px * s - 6, o.v_px * s); g.lineTo(o.u_px * s + 6, o.v_px * s);
+      g.moveTo(o.u_px * s, o.v_px * s - 6); g.lineTo(o.u_px * s, o.v_px * s + 6); g.stroke();
+      detText = `found: centre (${o.u_px.toFixed(1)}, ${o.v_px.toFixed(1)}) px, radius ${(o.r_px || 0).toFixed(1)} px`;
+    } else if (o.found === false) detText = `not found: ${o.reason || "no reason given"}`;
+    else detText = "no detection for this frame";
+    frameText = `${info.width_px}x${info.height_px} shown at ${bmp.width}x${bmp.height}, frame ${info.seq}`;
+    bmp.close();
+    view.framesShown++;
+    c.dataset.frames = String(view.framesShown);
+    send({ type: "drawn", seq: info.seq });
+  }
+  // The texts under the picture change with every frame: they are set with the state panel, a
+  // few times a second, and only when they changed (each change is a re-layout).
+  function setText(id, text, cls) {
+    const el = $(id);
+    if (el.textContent !== text) el.textContent = text;
+    if (cls !== undefined && el.className !== cls) el.className = cls;
   }
 
   const STATE_NAMES = [["t_s", "time (s)"], ["mailbox", "mode"], ["actuator", "arm streaming"], ["controller", "controller"],
     ["camera_hz", "camera (Hz)"], ["arm_hz", "streamer (Hz)"], ["frames", "frames"], ["dropped", "dropped"],
     ["overruns", "overruns"], ["fault", "fault"], ["progress", "progress"], ["speed", "speed"]];
+  // The state panel: one row per name, made once; a value cell's text is replaced only when it
+  // changed, and a row hidden while it has no value.
+  const stateCells = new Map();
   function showState(st) {
-    const rows = [];
-    const all = Object.assign({ actuator: meta.actuator, controller: meta.controller }, st);
-    for (const [k, name] of STATE_NAMES) {
-      const v = all[k];
-      if (v === undefined || v === null || v === "") continue;
-      rows.push(`<tr><td>${name}</td><td>${typeof v === "number" ? UPlot.fmt(Math.round(v * 100) / 100) : v}</td></tr>`);
+    const table = $("state");
+    if (!stateCells.size) {
+      for (const [k, name] of STATE_NAMES) {
+        const tr = table.insertRow(), a = tr.insertCell(), b = tr.insertCell();
+        a.textContent = name; tr.hidden = true; stateCells.set(k, { tr, td: b });
+      }
     }
-    $("state").innerHTML = rows.join("");
+    const all = Object.assign({ actuator: meta.actuator, controller: meta.controller }, st);
+    for (const [k] of STATE_NAMES) {
+      const v = all[k], cell = stateCells.get(k);
+      const empty = v === undefined || v === null || v === "";
+      if (cell.tr.hidden !== empty) cell.tr.hidden = empty;
+      if (empty) continue;
+      const text = typeof v === "number" ? UPlot.fmt(Math.round(v * 100) / 100) : String(v);
+      if (cell.td.textContent !== text) cell.td.textContent = text;
+    }
+    if (detText) setText("det", detText, detText.startsWith("found") ? "det found" : detText.startsWith("not") ? "det missing" : "det");
+    if (frameText) setText("frame-info", frameText);
+    view.stateUpdates++;
   }
 
   function showSweep() {
@@ -109,16 +140,46 @@
     }
   }
 
-  // The plots are redrawn at most CHART_HZ times a second (the browser's drawing is the view's
-  // largest CPU cost on the machine that also runs the loop).
-  const CHART_HZ = 8;
-  let chartsDirty = false;
-  setInterval(() => { if (chartsDirty && pos) { chartsDirty = false; pos.draw(); tilt.draw(); plate.draw(); } }, 1000 / CHART_HZ);
+  // The browser's drawing is the view's largest CPU cost on the machine that also runs the loop,
+  // so everything is drawn on requestAnimationFrame, and only what is due: a new camera frame at
+  // once, the plots at most CHART_HZ times a second, the state panel and the texts STATE_HZ
+  // times. No animation frame is asked for while nothing changed (an idle page costs nothing).
+  const CHART_HZ = 5, STATE_HZ = 4;
+  let chartsDirty = false, pendingState = null, lastCharts = -1e9, lastState = -1e9, rafPending = false, timer = null;
+  function schedule() {
+    if (rafPending) return;
+    const now = performance.now();
+    let due = frameToDraw ? now : Infinity;
+    if (chartsDirty && pos) due = Math.min(due, lastCharts + 1000 / CHART_HZ);
+    if (pendingState || (detText && detText !== $("det").textContent)) due = Math.min(due, lastState + 1000 / STATE_HZ);
+    if (!Number.isFinite(due)) return;
+    if (due > now + 1) {
+      if (timer === null) timer = setTimeout(() => { timer = null; schedule(); }, due - now);
+      return;
+    }
+    if (timer !== null) { clearTimeout(timer); timer = null; }
+    rafPending = true;
+    requestAnimationFrame(render);
+  }
+  function render() {
+    rafPending = false;
+    const now = performance.now();
+    if (frameToDraw) { const f = frameToDraw; frameToDraw = null; paintFrame(f.info, f.bmp); }
+    if (chartsDirty && pos && now >= lastCharts + 1000 / CHART_HZ - 2) {
+      chartsDirty = false; lastCharts = now; pos.draw(); tilt.draw(); plate.draw(); view.chartDraws++;
+    }
+    if (now >= lastState + 1000 / STATE_HZ - 2 && (pendingState || detText !== $("det").textContent)) {
+      lastState = now; showState(pendingState || lastStateValues); pendingState = null;
+    }
+    schedule();
+  }
+  let lastStateValues = {};
 
   let ws = null;
   function send(m) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(m)); }
 
   function onUpdate(u) {
+    view.updates++;
     for (const s of u.samples) {
       const [, t, x, y, cx, cy, ax, ay] = s;
       const mm = (v) => v === null ? null : v * 1000, dg = (v) => v === null ? null : v * deg;
@@ -128,18 +189,21 @@
       view.samples++; view.lastT = t;
     }
     if (u.samples.length) chartsDirty = true;
-    if (u.state && Object.keys(u.state).length) showState(u.state);
+    if (u.state && Object.keys(u.state).length) pendingState = lastStateValues = u.state;
+    const list = $("events");
     for (const e of u.events) {
       const li = document.createElement("li");
       li.textContent = `${new Date(e.time_unix * 1000).toLocaleTimeString()} ${e.kind}${e.text ? ": " + e.text : ""}`;
-      $("events").prepend(li);
+      list.prepend(li);
+      if (list.childElementCount > 50) list.lastElementChild.remove();
     }
     if (u.sweep_info) sweepInfo = u.sweep_info;
     if (u.sweep.length || u.sweep_info) { sweepRows.push(...u.sweep); showSweep(); }
     const stop = $("stop");
-    stop.disabled = !u.can_stop || u.stop_requested || !!u.outcome;
-    if (u.stop_requested && !u.outcome) stop.textContent = "STOPPING...";
-    if (u.outcome) {
+    const disabled = !u.can_stop || u.stop_requested || !!u.outcome;
+    if (stop.disabled !== disabled) stop.disabled = disabled;
+    if (u.stop_requested && !u.outcome && stop.textContent !== "STOPPING...") stop.textContent = "STOPPING...";
+    if (u.outcome && !view.outcome) {
       view.outcome = u.outcome;
       const o = $("outcome"); o.hidden = false; o.textContent = u.outcome.text; o.className = u.outcome.ok ? "" : "bad";
       o.dataset.ok = String(u.outcome.ok);
@@ -147,6 +211,7 @@
       const c = $("conn"); c.textContent = "ended"; c.className = "pill ended";
     }
     if (u.frame) pendingFrame = u.frame;
+    schedule();
   }
 
   function connect() {
