@@ -37,46 +37,75 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
-def browser_executable(chromium: str, nice: int, tmp: str) -> str:
-    """``chromium`` itself, or (``nice`` > 0) a wrapper in ``tmp`` that execs it under
-    ``nice -n NICE``: a browser started at a lower priority, as a person may start theirs."""
-    if nice <= 0:
+def browser_executable(chromium: str, nice: int, tmp: str, as_user: bool = False) -> str:
+    """``chromium`` itself, or a wrapper in ``tmp`` that execs it under ``nice -n NICE`` and/or
+    (``as_user``) without CAP_SYS_NICE. Run by root, chromium raises its display threads (its
+    main and IO threads, the GPU process's compositor, each renderer's compositor) to nice -8;
+    started by a user without that capability, as a person's browser is, it cannot, and they stay
+    at the nice it was started with."""
+    if nice <= 0 and not as_user:
         return chromium
-    wrapper = Path(tmp) / f"chromium-nice{nice}"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n {int(nice)} {chromium} "$@"\n')
+    wrapper = Path(tmp) / f"chromium-nice{nice}{'-user' if as_user else ''}"
+    pre = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " if as_user else ""
+    pre += f"nice -n {int(nice)} " if nice > 0 else ""
+    wrapper.write_text(f'#!/bin/sh\nexec {pre}{chromium} "$@"\n')
     wrapper.chmod(0o755)
     return str(wrapper)
 
 
-def _tree_cpu_s(root: int, exclude: int | None = None) -> float:
-    """CPU seconds (user + system) of the live descendants of ``root`` (not of ``exclude``):
-    the browser and playwright's driver, here."""
+def browser_procs(user_data_dir: str) -> list[int]:
+    """The pids of one chromium: the processes whose command line names ``user_data_dir`` (its
+    browser process) and their descendants (GPU, network, renderers, zygotes)."""
     ppid: dict[int, int] = {}
-    cpu: dict[int, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
+    mine: set[int] = set()
+    key = f"--user-data-dir={user_data_dir}".encode()
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
         try:
-            fields = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            ppid[int(d)] = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            if key in Path(f"/proc/{d}/cmdline").read_bytes():
+                mine.add(int(d))
         except OSError:
             continue
-        ppid[int(d)] = int(fields[1])
-        cpu[int(d)] = (int(fields[11]) + int(fields[12])) / tick
-    total = 0.0
-    for pid in cpu:
-        q, inside = pid, False
-        while q in ppid and q > 1:
-            if q == exclude:
-                inside = False
-                break
-            if ppid[q] == root:
-                inside = True
-                break
+    out = []
+    for pid in ppid:
+        q = pid
+        while q in ppid and q > 1 and q not in mine:
             q = ppid[q]
-        if inside and pid != exclude:
-            total += cpu[pid]
-    return total
+        if q in mine:
+            out.append(pid)
+    return out
+
+
+def browser_cpu_s(user_data_dir: str) -> dict[int, float]:
+    """CPU seconds (user + system) of each process of that chromium."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for pid in browser_procs(user_data_dir):
+        try:
+            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[pid] = (int(f[11]) + int(f[12])) / tick
+    return out
+
+
+def chromium_thread_nices(user_data_dir: str) -> dict[int, int]:
+    """How many threads of that chromium run at each nice value."""
+    out: dict[int, int] = {}
+    for pid in browser_procs(user_data_dir):
+        try:
+            tasks = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for t in tasks:
+            try:
+                ni = int(Path(f"/proc/{pid}/task/{t}/stat").read_text().rsplit(")", 1)[1].split()[16])
+            except (OSError, IndexError, ValueError):
+                continue
+            out[ni] = out.get(ni, 0) + 1
+    return out
 
 
 class SocketClient:
@@ -121,7 +150,7 @@ class SocketClient:
             pass
 
 
-def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
+def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None) -> dict:
     out = workdir / tag
     cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
     if page is not None:
@@ -143,7 +172,10 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
         shown0 = 0
 
         def poll() -> None:
+            t_nice = time.monotonic() + duration / 2
             while p.poll() is None:
+                if udd is not None and "chromium_nices" not in stats and time.monotonic() > t_nice:
+                    stats["chromium_nices"] = chromium_thread_nices(udd)
                 try:
                     with urllib.request.urlopen(url + "stats.json", timeout=1) as r:
                         stats.update(json.loads(r.read()))
@@ -153,9 +185,10 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
 
         th = threading.Thread(target=poll, daemon=True)
         th.start()
-    browser0 = _tree_cpu_s(os.getpid(), exclude=p.pid)
+    browser0 = browser_cpu_s(udd) if udd is not None else {}
     _, err = p.communicate(timeout=duration + 120)
-    browser_s = _tree_cpu_s(os.getpid()) - browser0
+    browser1 = browser_cpu_s(udd) if udd is not None else {}
+    browser_s = sum(c - browser0.get(pid, 0.0) for pid, c in browser1.items())
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if page is not None:
         th.join(2)
@@ -167,74 +200,117 @@ def one_run(duration: float, workdir: Path, tag: str, page) -> dict:
     return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
             "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
             "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats,
+            "realtime": (s["streamer"].get("realtime"), s["streamer"].get("client_realtime")),
             # CPU of urbop with its virtual controller and ur_rtde worker, and of the browser, per
             # second of the run (cores busy).
             "urbop_cores": (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / s["duration_s"],
-            "browser_cores": browser_s / s["duration_s"] if page is not None else 0.0,
+            "browser_cores": browser_s / s["duration_s"],
             "load": os.getloadavg()[0]}
+
+
+CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
+    "none": ("without a page", None),
+    "socket": ("socket client", "socket"),
+    "root": ("Chromium, root", (0, False)),
+    "user": ("Chromium, as a user", (0, True)),
+    "user-nice10": ("Chromium, user, nice 10", (10, True)),
+}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=3, help="runs per condition (default 3)")
     ap.add_argument("--duration", type=float, default=8.0, help="seconds per run (default 8)")
+    ap.add_argument("--conditions", default="none,socket,root,user,user-nice10",
+                    help="which, in this order, each run: " + ", ".join(f"{k} ({v[0]})" for k, v in CONDITIONS.items())
+                         + " (default all; 'none' always first: the ratios are to it)")
     a = ap.parse_args()
+    keys = [k.strip() for k in a.conditions.split(",") if k.strip()]
+    bad = [k for k in keys if k not in CONDITIONS]
+    if bad:
+        raise SystemExit(f"--conditions: unknown {', '.join(bad)}; expected some of {', '.join(CONDITIONS)}")
+    keys = ["none"] + [k for k in keys if k != "none"]
     chromium = shutil.which("chromium")
-    if chromium is None:
+    if chromium is None and any(isinstance(CONDITIONS[k][1], tuple) for k in keys):
         raise SystemExit("benchmarks/view.py needs Debian's chromium (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
-    res: dict[str, list[dict]] = {"without a page": [], "socket client": [], "with a page open": []}
+    res: dict[str, list[dict]] = {k: [] for k in keys}
     sock = SocketClient()
     failed: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(dir=tmp), executable_path=chromium,
-                                                    args=CHROMIUM_ARGS, headless=True,
-                                                    viewport={"width": 1400, "height": 1000})
-        page = ctx.new_page()
-        for k in range(a.runs):
-            for name, pg in (("without a page", None), ("socket client", sock), ("with a page open", page)):
-                r = one_run(a.duration, Path(tmp), f"{name.split()[0]}-{name.split()[-1]}-{k}", pg)
+        pages, ctxs, udds = {}, [], {}
+        for k in keys:
+            spec = CONDITIONS[k][1]
+            if spec == "socket":
+                pages[k] = sock
+            elif isinstance(spec, tuple):
+                udds[k] = tempfile.mkdtemp(dir=tmp)
+                ctx = pw.chromium.launch_persistent_context(
+                    udds[k], executable_path=browser_executable(chromium, spec[0], tmp, spec[1]),
+                    args=CHROMIUM_ARGS, headless=True, viewport={"width": 1400, "height": 1000})
+                ctxs.append(ctx)
+                pages[k] = ctx.new_page()
+            else:
+                pages[k] = None
+        for run in range(a.runs):
+            for k in keys:
+                name, pg = CONDITIONS[k][0], pages[k]
+                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k))
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
-                    print(f"  run {k + 1} {name:17s}: FAILED ({r['failed']}); left out of the medians", flush=True)
+                    print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)
                     continue
-                res[name].append(r)
+                res[k].append(r)
                 v = r["view"]
                 lat = (v.get("page_latency_ms") or {})
-                print(f"  run {k + 1} {name:17s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
+                nices = v.get("chromium_nices")
+                print(f"  run {run + 1} {name:24s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
                       f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}, urbop "
-                      f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores" if pg is page else "")
+                      f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores"
+                                                         if k in udds else "")
                       + f", load {r['load']:.1f}"
                       + (f"; page drew {v.get('page_frames_drawn')} frames of {v.get('frames_published')}, latency "
                          f"median {lat.get('median') or float('nan'):.0f} ms p99 {lat.get('p99') or float('nan'):.0f} ms"
-                         if pg else ""), flush=True)
-        ctx.close()
-    med = {name: {k: statistics.median(r[k] for r in rs) for k in ("frame_to_command_p99_ms", "lateness_p99_ms")}
-           for name, rs in res.items()}
-    base, bare, view = med["without a page"], med["socket client"], med["with a page open"]
-    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition (medians of the per-run p99s; "
-          f"ratios to 'without a page', target <= 1.10):")
-    print(f"  {'':30s} {'without a page':>15s} {'socket client':>14s} {'ratio':>6s} {'page in Chromium':>17s} {'ratio':>6s}")
-    for key, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
-                       ("lateness_p99_ms", "streamer lateness p99 (ms)")):
-        print(f"  {label:30s} {base[key]:15.2f} {bare[key]:14.2f} {bare[key] / base[key]:6.2f} {view[key]:17.2f} "
-              f"{view[key] / base[key]:6.2f}")
-    cores = {name: statistics.median(r["urbop_cores"] for r in rs) for name, rs in res.items()}
-    print(f"  {'urbop CPU (cores, incl. vurc)':30s} {cores['without a page']:15.2f} {cores['socket client']:14.2f} "
-          f"{cores['socket client'] / cores['without a page']:6.2f} {cores['with a page open']:17.2f} "
-          f"{cores['with a page open'] / cores['without a page']:6.2f}")
-    print(f"  the browser's own CPU: {statistics.median(r['browser_cores'] for r in res['with a page open']):.2f} cores "
-          f"(of the machine's {os.cpu_count()})")
+                         if pg else "")
+                      + (f"; chromium threads by nice {dict(sorted(nices.items()))}" if nices else ""), flush=True)
+        for ctx in ctxs:
+            ctx.close()
+    done = [k for k in keys if res[k]]
+    if "none" not in done:
+        raise SystemExit("no run without a page succeeded: nothing to compare with")
+    med = {k: {m: statistics.median(r[m] for r in res[k]) for m in ("frame_to_command_p99_ms", "lateness_p99_ms",
+                                                                  "urbop_cores", "browser_cores")} for k in done}
+    loads = [r["load"] for k in done for r in res[k]]
+    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
+          f"p99s; in brackets the ratio to 'without a page', target <= 1.10); load average {min(loads):.1f}-"
+          f"{max(loads):.1f}:")
+    print(f"  {'':30s}" + "".join(f" {CONDITIONS[k][0]:>24s}" for k in done))
+    base = med["none"]
+    for m, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
+                     ("lateness_p99_ms", "streamer lateness p99 (ms)"),
+                     ("urbop_cores", "urbop CPU (cores, incl. vurc)")):
+        print(f"  {label:30s}" + "".join(f" {med[k][m]:>15.2f} ({med[k][m] / base[m]:4.2f}x)" for k in done))
+    print(f"  {'the browser CPU (cores)':30s}" + "".join(
+        f" {med[k]['browser_cores']:>24.2f}" if isinstance(CONDITIONS[k][1], tuple) else f" {'-':>24s}" for k in done))
+    rt = {r["realtime"] for k in done for r in res[k]}
+    print(f"  urbop's streamer thread / ur_rtde worker got: {'; '.join(f'{x} / {y}' for x, y in sorted(rt, key=str))} "
+          f"(the loop thread, the twin's renderer and the virtual controller: normal scheduling, nice 0)")
+    for k in done:
+        if not isinstance(CONDITIONS[k][1], tuple):
+            continue
+        nices: dict[int, int] = {}
+        for r in res[k]:
+            for ni, n in (r["view"].get("chromium_nices") or {}).items():
+                nices[ni] = max(nices.get(ni, 0), n)
+        lats = [x for x in (r["view"].get("page_latency_ms", {}).get("median") for r in res[k]) if x is not None]
+        drawn = [r["view"].get("page_frames_drawn", 0) / a.duration for r in res[k]]
+        print(f"  {CONDITIONS[k][0]}: page latency, capture -> drawn, median "
+              f"{statistics.median(lats) if lats else float('nan'):.0f} ms (per run {', '.join(f'{x:.0f}' for x in lats)}; "
+              f"target <= 150 ms); page drew {statistics.median(drawn):.1f} frames/s; its threads by nice "
+              f"{dict(sorted(nices.items()))}")
     for name, why in failed.items():
         print(f"  FAILED runs ({name}): {len(why)}: {'; '.join(why)}")
-    lats = [r["view"].get("page_latency_ms", {}).get("median") for r in res["with a page open"]]
-    lats = [x for x in lats if x is not None]
-    drawn = [r["view"].get("page_frames_drawn", 0) / a.duration for r in res["with a page open"]]
-    if lats:
-        print(f"  page latency, capture -> drawn on the page: median {statistics.median(lats):.0f} ms "
-              f"(per run {', '.join(f'{x:.0f}' for x in lats)}; target <= 150 ms); page drew "
-              f"{statistics.median(drawn):.1f} frames/s")
 
 
 if __name__ == "__main__":
