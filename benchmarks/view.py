@@ -1,18 +1,25 @@
 """What the live view costs the loop, and how late its pictures are, on `urbop run --sim`.
 
-In one run of this script, alternating (so that the machine's load falls on all alike):
-  * without --view;
-  * with --view and a plain WebSocket client that takes every frame and answers "drawn" at once
-    (urbop's own cost: the server's thread, downscaling and encoding, no browser);
-  * with --view and a page open in headless Chromium (Debian's chromium, driven by playwright);
+In one run of this script, alternating (the order turns by one each round, so that the
+machine's drifting load falls on all alike), per round one run of each condition (--conditions):
+  * none: without --view;
+  * socket: with --view and a plain WebSocket client that takes every frame and answers "drawn"
+    at once (urbop's own cost: the server's thread, downscaling and encoding, no browser);
+  * root: with --view and a page open in headless Chromium (Debian's chromium, driven by
+    playwright) started as this script is, by root here: chromium then raises its display
+    threads (main, IO, GPU compositor, renderer compositor) to nice -8, above urbop's loop;
+  * user: the same browser without CAP_SYS_NICE (setpriv), as a person's browser runs: it
+    cannot raise any thread, all stay at the nice it was started with (urbop's);
+  * user-nice10: that, started under nice -n 10 (a browser a person starts at low priority);
 and per condition the median over runs of each run's
   * frame-to-command p99 (frame available -> tilt in the mailbox, summary.json processing_ms),
   * streamer lateness p99 (tick deadline -> command handed to ur_rtde),
-side by side with the ratio (target: within 10 %), and, with the page, the page latency:
-capture of a frame -> the page's "drawn" reply for it (an upper bound on capture -> shown by one
-loopback message; /stats.json of the view), median and p99, and the frames the page drew.
+with the median over rounds of the ratio to the same round's run without a page (target: within
+10 %), the CPU of urbop and of the browser, the browser threads' nice values, and, with a page,
+the page latency: capture of a frame -> the page's "drawn" reply for it (an upper bound on
+capture -> shown by one loopback message; /stats.json of the view) and the frames it drew.
 
-    python benchmarks/view.py [--runs 3] [--duration 8]
+    python benchmarks/view.py [--runs 3] [--duration 8] [--conditions none,socket,root,user,user-nice10]
 """
 
 from __future__ import annotations
@@ -254,13 +261,16 @@ def main() -> None:
             else:
                 pages[k] = None
         for run in range(a.runs):
-            for k in keys:
+            # The order turns by one each round (the machine's load drifts); round by round each
+            # condition is compared with the run without a page of the same round.
+            for k in keys[run % len(keys):] + keys[:run % len(keys)]:
                 name, pg = CONDITIONS[k][0], pages[k]
                 r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k))
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)
                     continue
+                r["round"] = run
                 res[k].append(r)
                 v = r["view"]
                 lat = (v.get("page_latency_ms") or {})
@@ -282,20 +292,27 @@ def main() -> None:
     med = {k: {m: statistics.median(r[m] for r in res[k]) for m in ("frame_to_command_p99_ms", "lateness_p99_ms",
                                                                   "urbop_cores", "browser_cores")} for k in done}
     loads = [r["load"] for k in done for r in res[k]]
+    base_of = {r["round"]: r for r in res["none"]}
+
+    def ratio(k: str, m: str) -> float:
+        """The median over rounds of this condition's figure over that of the round's run without a page."""
+        rs = [r[m] / base_of[r["round"]][m] for r in res[k] if r["round"] in base_of and base_of[r["round"]][m] > 0]
+        return statistics.median(rs) if rs else float("nan")
+
     print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
-          f"p99s; in brackets the ratio to 'without a page', target <= 1.10); load average {min(loads):.1f}-"
-          f"{max(loads):.1f}:")
+          f"p99s; in brackets the median over rounds of the ratio to the round's run without a page, target <= 1.10); "
+          f"load average {min(loads):.1f}-{max(loads):.1f}:")
     print(f"  {'':30s}" + "".join(f" {CONDITIONS[k][0]:>24s}" for k in done))
-    base = med["none"]
     for m, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"),
                      ("lateness_p99_ms", "streamer lateness p99 (ms)"),
                      ("urbop_cores", "urbop CPU (cores, incl. vurc)")):
-        print(f"  {label:30s}" + "".join(f" {med[k][m]:>15.2f} ({med[k][m] / base[m]:4.2f}x)" for k in done))
+        print(f"  {label:30s}" + "".join(f" {med[k][m]:>15.2f} ({ratio(k, m):4.2f}x)" for k in done))
     print(f"  {'the browser CPU (cores)':30s}" + "".join(
         f" {med[k]['browser_cores']:>24.2f}" if isinstance(CONDITIONS[k][1], tuple) else f" {'-':>24s}" for k in done))
     rt = {r["realtime"] for k in done for r in res[k]}
     print(f"  urbop's streamer thread / ur_rtde worker got: {'; '.join(f'{x} / {y}' for x, y in sorted(rt, key=str))} "
-          f"(the loop thread, the twin's renderer and the virtual controller: normal scheduling, nice 0)")
+          f"(the loop thread, the twin's renderer and the virtual controller: normal scheduling at this script's "
+          f"nice, {os.nice(0)})")
     for k in done:
         if not isinstance(CONDITIONS[k][1], tuple):
             continue
