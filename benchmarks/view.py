@@ -19,7 +19,7 @@ with the median over rounds of the ratio to the same round's run without a page 
 the page latency: capture of a frame -> the page's "drawn" reply for it (an upper bound on
 capture -> shown by one loopback message; /stats.json of the view) and the frames it drew.
 
-    python benchmarks/view.py [--runs 3] [--duration 8] [--conditions none,socket,root,user,user-nice10]
+    python benchmarks/view.py [--runs 3] [--duration 8] [--config FILE] [--conditions none,socket,root,user,user-nice10]
 """
 
 from __future__ import annotations
@@ -157,9 +157,11 @@ class SocketClient:
             pass
 
 
-def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None) -> dict:
+def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None) -> dict:
     out = workdir / tag
     cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
+    if config:
+        cmd += ["--config", config]
     if page is not None:
         cmd += ["--view", "0"]
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
@@ -228,6 +230,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=3, help="runs per condition (default 3)")
     ap.add_argument("--duration", type=float, default=8.0, help="seconds per run (default 8)")
+    ap.add_argument("--config", help="a config file for the runs (default urbop's: the 1080p twin camera)")
     ap.add_argument("--conditions", default="none,socket,root,user,user-nice10",
                     help="which, in this order, each run: " + ", ".join(f"{k} ({v[0]})" for k, v in CONDITIONS.items())
                          + " (default all; 'none' always first: the ratios are to it)")
@@ -265,7 +268,7 @@ def main() -> None:
             # condition is compared with the run without a page of the same round.
             for k in keys[run % len(keys):] + keys[:run % len(keys)]:
                 name, pg = CONDITIONS[k][0], pages[k]
-                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k))
+                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config)
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)
@@ -299,7 +302,7 @@ def main() -> None:
         rs = [r[m] / base_of[r["round"]][m] for r in res[k] if r["round"] in base_of and base_of[r["round"]][m] > 0]
         return statistics.median(rs) if rs else float("nan")
 
-    print(f"\nurbop run --sim, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
+    print(f"\nurbop run --sim{' --config ' + a.config if a.config else ''}, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
           f"p99s; in brackets the median over rounds of the ratio to the round's run without a page, target <= 1.10); "
           f"load average {min(loads):.1f}-{max(loads):.1f}:")
     print(f"  {'':30s}" + "".join(f" {CONDITIONS[k][0]:>24s}" for k in done))

@@ -60,7 +60,6 @@
     frameText = `${info.width_px}x${info.height_px} shown at ${bmp.width}x${bmp.height}, frame ${info.seq}`;
     bmp.close();
     view.framesShown++;
-    c.dataset.frames = String(view.framesShown);
     send({ type: "drawn", seq: info.seq });
   }
   // The texts under the picture change with every frame: they are set with the state panel, a
