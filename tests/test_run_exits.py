@@ -126,7 +126,7 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
             assert "sent 'stop' on a fresh dashboard connection" in res.streamer["program"]
         else:
             assert res.streamer["stall_recovered"] is True and res.streamer["arm_stopped"] is True
-        assert program_state(vurc.host).startswith("STOPPED")
+        assert program_state(vurc.host).startswith("STOPPED"), vurc.faults.log()[-8:]
         time.sleep(1.0)      # nothing re-uploads a program afterwards
         assert program_state(vurc.host).startswith("STOPPED")
 

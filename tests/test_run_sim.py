@@ -248,7 +248,7 @@ def test_garbage_detections_never_leave_the_envelope_on_the_real_client(vurc):
         rig.stop()
         recv.disconnect()
         arm.disconnect()
-    assert res.reason == "duration", res.error
+    assert res.reason == "duration", (res.error, vurc.faults.log()[-8:])
     lim = math.radians(cfg.limits.max_tilt_deg) + 1e-9
     home = geom.home_tcp_pose
     sent = [t for t in ticks if t.sent]

@@ -92,3 +92,33 @@ def test_a_register_cleared_right_after_the_script_was_sent_is_in_place_when_it_
     finally:
         server.running = False
         loop.join(5.0)
+
+
+def test_a_stop_while_a_program_is_starting_stops_it_too():
+    """ur_rtde re-uploads its script by itself after a lost link; urbop then stops the program
+    through a fresh dashboard connection. A stop that comes while the script is still starting
+    must leave nothing running afterwards (it once left the script PLAYING)."""
+    host = free_host(fault_port=30100)
+    server = Server(VurcOptions(host=host))
+    hold = HoldAfterScript(server)
+    loop = threading.Thread(target=server.serve_forever, daemon=True)
+    loop.start()
+    ctrl = server.ctrl
+    try:
+        with socket.create_connection((host, 29999), timeout=3.0) as dash, \
+                socket.create_connection((host, 30003), timeout=3.0) as script:
+            f = dash.makefile("rwb")
+            f.readline()                                            # the welcome line
+            script.sendall(MINI.encode())
+            wait_for(hold.held.is_set, what="the server to take the script in and run a cycle")
+            assert ctrl.program is None and ctrl.starting           # taken in, not started yet
+            f.write(b"stop\n")
+            f.flush()
+            hold.go.set()
+            assert f.readline().decode().strip() == "Stopped"
+            time.sleep(2 * PROGRAM_START_S)
+            assert ctrl.program is None and not ctrl.starting and ctrl.runtime_state != PLAYING
+            assert any("not started: stopped from the dashboard" in text for _, text in ctrl.log)
+    finally:
+        server.running = False
+        loop.join(5.0)

@@ -123,6 +123,8 @@ class VirtualController:
         self.latency_s = 0.0
         self.delayed: deque[tuple[float, list[tuple[str, Any]]]] = deque()
         self.programs: list[ProgramRecord] = []
+        # programs received but not started yet (compiling): (due time, kind, name, text, port)
+        self.starting: list[tuple[float, str, str, str, int]] = []
         self.last_spec = None               # ScriptSpec of the last control script received
         self.log: deque[tuple[float, str]] = deque(maxlen=400)
         # Every motion command a control program received (a rehearsal checks each against the
@@ -252,6 +254,27 @@ class VirtualController:
         self.digital_out = (self.digital_out | (1 << n)) if value else (self.digital_out & ~(1 << n))
 
     # -- programs -------------------------------------------------------------------------
+    def queue_program(self, due: float, kind: str, name: str, text: str, port: int) -> None:
+        """A program that starts at ``due`` (the server's clock) unless a stop comes first."""
+        self.starting.append((due, kind, name, text, port))
+
+    def program_due(self, now: float) -> bool:
+        return bool(self.starting) and self.starting[0][0] <= now
+
+    def start_queued_program(self) -> ProgramRecord:
+        _, kind, name, text, port = self.starting.pop(0)
+        return self.receive_program(kind, name, text, port)
+
+    def _cancel_starting(self, why: str) -> bool:
+        """A stop also stops the programs still starting (a stop that came while ur_rtde's
+        re-uploaded script was compiling left it PLAYING afterwards)."""
+        for _, kind, name, _, _ in self.starting:
+            if kind != "secondary":
+                self.log_text(f"Program {name} not started: {why}")
+        had = bool(self.starting)
+        self.starting = [p for p in self.starting if p[1] == "secondary"]
+        return had
+
     def receive_program(self, kind: str, name: str, text: str, port: int) -> ProgramRecord:
         """A complete program (``def``/``sec`` block or one bare statement) from a script port."""
         self.counters["programs_received"] += 1
@@ -312,8 +335,9 @@ class VirtualController:
                       P.LEVEL_ERROR if error else P.LEVEL_INFO, rtde=error)
 
     def stop_program(self, why: str) -> bool:
+        cancelled = self._cancel_starting(why)
         if self.program is None:
-            return False
+            return cancelled
         self.program_finished(self.program, why)
         return True
 
@@ -363,6 +387,7 @@ class VirtualController:
         self.pstop_at = self.now
         self.arm.halt()
         self.log_text(f"Protective stop: {reason}", P.LEVEL_ERROR, rtde=True)
+        self._cancel_starting("protective stop")
         if self.program is not None:
             self.program_finished(self.program, "protective stop")
 
@@ -370,6 +395,7 @@ class VirtualController:
         self.safety_mode = ROBOT_EMERGENCY_STOP
         self.arm.halt()
         self.log_text("Emergency stop pressed", P.LEVEL_ERROR, rtde=True)
+        self._cancel_starting("emergency stop")
         if self.program is not None:
             self.program_finished(self.program, "emergency stop")
         self.robot_mode = POWER_OFF
@@ -408,6 +434,7 @@ class VirtualController:
             self.pending_mode = (self.now + self.options.power_on_s, IDLE)
 
     def power_off(self) -> None:
+        self._cancel_starting("power off")
         if self.program is not None:
             self.program_finished(self.program, "power off")
         self.arm.halt()

@@ -447,7 +447,6 @@ class Server:
         self._ids = 0
         self.out = out
         self.setups: list[dict] = []
-        self.pending_programs: list[tuple[float, str, str, str, int]] = []
         self.scheduling = "normal"          # what the process got (set by `urbop vurc`)
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
@@ -499,14 +498,14 @@ class Server:
         clears it, and ``reuploadScript()`` sends the control script at once on another
         socket. Started the moment its last line was read, the new control script met the
         stale 255 about one run in fifty (the clear was taken in after the script) and ended
-        at once ("Received stop script!")."""
-        self.pending_programs.append((time.monotonic() + PROGRAM_START_S, kind, name, text, port))
+        at once ("Received stop script!"). A stop meanwhile (dashboard, safety, power) cancels
+        it, as it stops a running one (VirtualController.queue_program)."""
+        self.ctrl.queue_program(time.monotonic() + PROGRAM_START_S, kind, name, text, port)
 
     def start_due_programs(self, now: float) -> None:
-        while self.pending_programs and self.pending_programs[0][0] <= now:
-            _, kind, name, text, port = self.pending_programs.pop(0)
+        while self.ctrl.program_due(now):
             self.read_rtde_inputs()
-            self.ctrl.receive_program(kind, name, text, port)
+            self.ctrl.start_queued_program()
 
     def read_rtde_inputs(self) -> None:
         """Read what the RTDE connections have waiting, before a program or a dashboard
@@ -573,7 +572,7 @@ class Server:
             now = monotonic()
             if now < next_tick:
                 continue
-            if self.pending_programs:
+            if self.ctrl.starting:
                 self.start_due_programs(now)
             due = int((now - next_tick) / dt) + 1
             late = now - next_tick
