@@ -72,6 +72,7 @@ def test_zero_configuration_flange_position():
 @settings(max_examples=200, deadline=None)
 @given(angles)
 @example([0.0, 0.0, 0.0, -2.875, 0.0, 0.0])        # wrist and elbow singular at once
+@example([0.0, -0.375, math.pi, 0.0, 0.015625, 0.0])  # elbow folded (q3 = pi): found by hypothesis
 def test_every_inverse_solution_reaches_the_pose_and_the_original_is_among_them(q):
     T = kin.fk_flange(q)
     sols = kin.ik_flange_all(T, q[5])
@@ -79,8 +80,10 @@ def test_every_inverse_solution_reaches_the_pose_and_the_original_is_among_them(
     for s in sols:
         # 1e-6: at the wrist singularity acos() loses half the digits of q5
         assert np.allclose(np.array(kin.fk_flange(s)), np.array(T), atol=1e-6)
-    # away from the wrist singularity the original configuration is one of the solutions
-    if abs(math.sin(q[4])) > 1e-3:
+    # away from the wrist and elbow singularities the original configuration is one of the
+    # solutions (at q3 = 0 or pi, acos() of +-1 loses half the digits of q3 as well: a folded
+    # elbow came back 1.0005e-6 rad off, while its pose still matched within 1e-6 m above)
+    if abs(math.sin(q[4])) > 1e-3 and abs(math.sin(q[2])) > 1e-3:
         assert min(max(abs(math.remainder(a - b, 2 * math.pi)) for a, b in zip(s, q)) for s in sols) < 1e-6
 
 

@@ -43,9 +43,11 @@ atexit.register(_stop_all_at_exit)
 
 # The SCHED_FIFO priority the twin's controller asks for in `run --sim` and `sweep --sim`
 # (where permitted): a real controller runs on its own real-time machine, never starved by the
-# client's load; below urbop's own streamer and ur_rtde worker threads ([robot] rt_priority 20),
-# so the twin does not disturb the timing of the code under test.
-TWIN_RT_PRIORITY = 10
+# client's load. Above urbop's own streamer and ur_rtde worker threads ([robot] rt_priority 20):
+# ur_rtde busy-waits for the control script's handshake, and a twin at 10 once took in no input
+# for 0.5 s in a full suite (two runs side by side; its watchdog stopped the program). The twin
+# sleeps between its 2 ms cycles, so it costs the code under test a fraction of a core.
+TWIN_RT_PRIORITY = 30
 
 
 def fifo_permitted() -> bool:
