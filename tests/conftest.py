@@ -116,3 +116,13 @@ def pytest_terminal_summary(terminalreporter):
                                     f"(in CI they fail); see the skip reasons above:", yellow=True)
         for nodeid in FOOTAGE_SKIPS:
             terminalreporter.write_line(f"  {nodeid}", yellow=True)
+
+
+def controller_log(vurc, n: int = 12) -> str:
+    """The last ``n`` lines of a virtual controller's own log, for a failure message (a string:
+    pytest shortens the repr of a long tuple, not a message)."""
+    try:
+        entries = vurc.faults.log()[-n:]
+    except Exception as exc:  # noqa: BLE001 - a failure message must not fail
+        return f"(controller log not available: {exc})"
+    return "controller log:\n" + "\n".join(f"  {t:.3f} {text}" for t, text in entries)

@@ -34,7 +34,7 @@ from urbop.vision.calibration import load_calibration, load_hsv
 from urbop.vision.detector import BallDetector, DetectorConfig
 from urbop.vision.sources import CameraSource, CaptureClock, PacedSource, open_live_source, open_source
 
-from conftest import SRC
+from conftest import SRC, controller_log
 
 # the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
 TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
@@ -211,7 +211,8 @@ def _live_loop(vurc, rig, source, duration_s: float = 1.2):
     cfg = rig["cfg"]
     cal, hsv = load_calibration(rig["cal"]), load_hsv(rig["hsv"])
     vurc.faults.home()
-    arm = URRtdeArm(vurc.host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
+    arm = URRtdeArm(vurc.host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz,
+                    rt_priority=cfg.robot.rt_priority)          # as `urbop run` makes it
     arm.open()
     report = run_preflight(arm, cfg)
     assert report.ok, [c.line() for c in report.failed]
@@ -223,7 +224,7 @@ def _live_loop(vurc, rig, source, duration_s: float = 1.2):
     finally:
         source.close()
         arm.disconnect()
-    assert res.reason in ("duration", "end of source"), (res.error, vurc.faults.log()[-8:])
+    assert res.reason in ("duration", "end of source"), f"{res.error}\n{controller_log(vurc)}"
     return res
 
 

@@ -31,7 +31,7 @@ from urbop.robot.safety import inclination_rad
 from urbop.sim.vurc.faults import FaultClient
 from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, fifo_permitted, free_host
 
-from conftest import SRC, small_camera_overrides
+from conftest import SRC, controller_log, small_camera_overrides
 from test_robot_run import rig_setup
 from test_run_sim import rig_parts, rows, start_run, wait_for_rows
 
@@ -126,7 +126,7 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
             assert "sent 'stop' on a fresh dashboard connection" in res.streamer["program"]
         else:
             assert res.streamer["stall_recovered"] is True and res.streamer["arm_stopped"] is True
-        assert program_state(vurc.host).startswith("STOPPED"), vurc.faults.log()[-8:]
+        assert program_state(vurc.host).startswith("STOPPED"), controller_log(vurc)
         time.sleep(1.0)      # nothing re-uploads a program afterwards
         assert program_state(vurc.host).startswith("STOPPED")
 
@@ -168,7 +168,7 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
             rig.stop()
             recv.disconnect()
             arm.disconnect()
-        assert res.reason == "end of source", (res.error, vurc.faults.log()[-8:])
+        assert res.reason == "end of source", f"{res.error}\n{controller_log(vurc)}"
         assert res.streamer["levelled"] is True, res.streamer["level"]
         # The plate was tilted when the source ended ...
         last_track = max(i for i, t in enumerate(ticks) if t.mode == "track")

@@ -29,7 +29,7 @@ from urbop.sim.vurc.faults import FaultClient
 from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, fifo_permitted, free_host
 from urbop.vision.detector import BallDetector, DetectorConfig
 
-from conftest import SRC, small_camera_overrides
+from conftest import SRC, controller_log, small_camera_overrides
 from test_robot_run import GarbageDetector
 
 # the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
@@ -225,7 +225,8 @@ def vurc():
 
 def rig_parts(cfg, host: str):
     import rtde_receive
-    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
+    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz,
+                    rt_priority=cfg.robot.rt_priority)          # as `urbop run` makes it
     arm.connect()
     recv = rtde_receive.RTDEReceiveInterface(host)
     geom = home_geometry(cfg, arm.state().tcp_pose)
@@ -248,7 +249,7 @@ def test_garbage_detections_never_leave_the_envelope_on_the_real_client(vurc):
         rig.stop()
         recv.disconnect()
         arm.disconnect()
-    assert res.reason == "duration", (res.error, vurc.faults.log()[-8:])
+    assert res.reason == "duration", f"{res.error}\n{controller_log(vurc)}"
     lim = math.radians(cfg.limits.max_tilt_deg) + 1e-9
     home = geom.home_tcp_pose
     sent = [t for t in ticks if t.sent]
