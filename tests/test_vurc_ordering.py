@@ -24,7 +24,7 @@ from test_vurc_program import MINI
 from urbop.sim.vurc.controller import PLAYING, ControlProgram, VurcOptions
 from urbop.sim.vurc.launcher import free_host
 from urbop.sim.vurc.rtdeclient import RtdeProbe
-from urbop.sim.vurc.server import PROGRAM_START_S, ScriptConn, Server
+from urbop.sim.vurc.server import PROGRAM_START_S, DashboardConn, ScriptConn, Server
 
 REG = "input_int_register_24"      # the command register of the MINI script (offset 24)
 
@@ -119,6 +119,53 @@ def test_a_stop_while_a_program_is_starting_stops_it_too():
             time.sleep(2 * PROGRAM_START_S)
             assert ctrl.program is None and not ctrl.starting and ctrl.runtime_state != PLAYING
             assert any("not started: stopped from the dashboard" in text for _, text in ctrl.log)
+    finally:
+        server.running = False
+        loop.join(5.0)
+
+
+class HoldThenDashboardFirst:
+    """Wraps the server loop's selector: held while ``hold`` is set (the client's messages pile
+    up); then the dashboard's events come first, the worst order for a stop."""
+
+    def __init__(self, server: Server) -> None:
+        self.select = server.sel.select
+        self.hold = threading.Event()
+        self.held = threading.Event()
+        self.go = threading.Event()
+        server.sel.select = self
+
+    def __call__(self, timeout=None):
+        if self.hold.is_set() and not self.go.is_set():
+            self.held.set()
+            self.go.wait(5.0)
+        events = self.select(timeout)
+        return sorted(events, key=lambda e: not isinstance(e[0].data, DashboardConn))
+
+
+def test_a_stop_read_with_a_script_sent_before_it_stops_that_script():
+    """A client that sent a program and died, then urbop's "stop" on a fresh dashboard
+    connection: both waiting in one wake-up, the program must not start after the stop."""
+    host = free_host(fault_port=30100)
+    server = Server(VurcOptions(host=host))
+    order = HoldThenDashboardFirst(server)
+    loop = threading.Thread(target=server.serve_forever, daemon=True)
+    loop.start()
+    ctrl = server.ctrl
+    try:
+        with socket.create_connection((host, 29999), timeout=3.0) as dash, \
+                socket.create_connection((host, 30003), timeout=3.0) as script:
+            f = dash.makefile("rwb")
+            f.readline()                                            # the welcome line
+            order.hold.set()
+            wait_for(order.held.is_set, what="the server loop to hold")
+            script.sendall(MINI.encode())                           # the program, then the stop
+            f.write(b"stop\n")
+            f.flush()
+            order.go.set()
+            assert f.readline().decode().strip() == "Stopped"
+            time.sleep(2 * PROGRAM_START_S)
+            assert ctrl.program is None and ctrl.runtime_state != PLAYING, [t for _, t in ctrl.log][-4:]
     finally:
         server.running = False
         loop.join(5.0)

@@ -338,7 +338,9 @@ class DashboardConn(Conn):
                 return
             line = bytes(self.inbuf[:i]).decode("utf-8", "replace")
             del self.inbuf[:i + 1]
-            self.server.read_rtde_inputs()
+            # everything a client sent before this line is taken in first: a program a dying
+            # client sent just before urbop's "stop" must be stopped by it, not start after it
+            self.server.read_waiting(("rtde", "script"))
             text, action = dashboard.reply(self.server.ctrl, line)
             self.send((text + "\n").encode())
             if action == "close":
@@ -504,15 +506,15 @@ class Server:
 
     def start_due_programs(self, now: float) -> None:
         while self.ctrl.program_due(now):
-            self.read_rtde_inputs()
+            self.read_waiting(("rtde",))
             self.ctrl.start_queued_program()
 
-    def read_rtde_inputs(self) -> None:
-        """Read what the RTDE connections have waiting, before a program or a dashboard
+    def read_waiting(self, kinds: tuple[str, ...] = ("rtde",)) -> None:
+        """Read what the connections of ``kinds`` have waiting, before a program or a dashboard
         command takes effect: the selector lists the sockets of one wake-up in no particular
         order, and a real controller takes each message in the order it came."""
         for c in list(self.conns):
-            if c.kind == "rtde" and not c.closed:
+            if c.kind in kinds and not c.closed:
                 c.read_waiting()
 
     def note(self, text: str) -> None:
