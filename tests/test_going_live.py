@@ -29,15 +29,18 @@ from urbop.robot.arm import URRtdeArm
 from urbop.robot.preflight import run_preflight
 from urbop.robot.run import run_loop
 from urbop.sim.camera import SyntheticCamera, write_synthetic_calibration
-from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
+from urbop.sim.vurc.launcher import VurcProcess
 from urbop.vision.calibration import load_calibration, load_hsv
 from urbop.vision.detector import BallDetector, DetectorConfig
 from urbop.vision.sources import CameraSource, CaptureClock, PacedSource, open_live_source, open_source
 
 from conftest import SRC, controller_log
 
-# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
-TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
+# The in-process runs below keep their twin at normal priority (run --sim gives its own twin
+# SCHED_FIFO 30): with it under SCHED_FIFO, in a full suite an in-process run (its loop in the
+# pytest process) went 0.5 s without a command and the twin's watchdog stopped the program,
+# 2 suites of 3; not explained yet (issue 13).
+TWIN: dict = {}
 
 # A 640x360 camera with the first-session envelope (3 deg, 20 deg/s).
 SMALL = ("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"

@@ -29,14 +29,17 @@ from urbop.sim.arm import SimArm
 from urbop.robot.run import home_geometry, run_loop
 from urbop.robot.safety import inclination_rad
 from urbop.sim.vurc.faults import FaultClient
-from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, fifo_permitted, free_host
+from urbop.sim.vurc.launcher import VurcProcess, fifo_permitted, free_host
 
 from conftest import SRC, controller_log, small_camera_overrides
 from test_robot_run import rig_setup
 from test_run_sim import rig_parts, rows, start_run, wait_for_rows
 
-# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
-TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
+# The in-process runs below keep their twin at normal priority (run --sim gives its own twin
+# SCHED_FIFO 30): with it under SCHED_FIFO, in a full suite an in-process run (its loop in the
+# pytest process) went 0.5 s without a command and the twin's watchdog stopped the program,
+# 2 suites of 3; not explained yet (issue 13).
+TWIN: dict = {}
 FIFO = fifo_permitted()
 
 LEVEL_DEG = 0.5          # issue 18: every exit with a reachable arm within 0.5 deg of level

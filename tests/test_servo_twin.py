@@ -8,13 +8,15 @@ import pytest
 
 from urbop.config import load_config
 from urbop.experiments.servo_twin import compare, live_servo_run, tilt_sequence, twin_servo_run
-from urbop.sim.vurc.launcher import VurcProcess
+from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
 
 
 @pytest.mark.realtime
 def test_the_twins_servo_arm_follows_the_live_streamer_and_virtual_arm():
     cfg = load_config(overrides={"actuator.mode": "servo"})
-    with VurcProcess(host="auto") as v:
+    # the twin as run --sim starts it (SCHED_FIFO where permitted; at normal priority a full
+    # suite once starved it into a protective stop of its own)
+    with VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as v:
         rec = live_servo_run(cfg, v.host, tilt_sequence())
     assert len(rec.t_s) > 400                     # ~4.9 s of 125 Hz ticks
     skip = (rec.t_s - rec.grid_t0_s) > 0.05
