@@ -214,8 +214,7 @@ def _live_loop(vurc, rig, source, duration_s: float = 1.2):
     cfg = rig["cfg"]
     cal, hsv = load_calibration(rig["cal"]), load_hsv(rig["hsv"])
     vurc.faults.home()
-    arm = URRtdeArm(vurc.host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz,
-                    rt_priority=cfg.robot.rt_priority)          # as `urbop run` makes it
+    arm = URRtdeArm(vurc.host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
     arm.open()
     report = run_preflight(arm, cfg)
     assert report.ok, [c.line() for c in report.failed]

@@ -228,8 +228,7 @@ def vurc():
 
 def rig_parts(cfg, host: str):
     import rtde_receive
-    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz,
-                    rt_priority=cfg.robot.rt_priority)          # as `urbop run` makes it
+    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
     arm.connect()
     recv = rtde_receive.RTDEReceiveInterface(host)
     geom = home_geometry(cfg, arm.state().tcp_pose)
