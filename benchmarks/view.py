@@ -157,6 +157,15 @@ class SocketClient:
             pass
 
 
+def read_view_url(p: subprocess.Popen) -> str:
+    """The live view's URL from a starting `urbop run --view`'s output (or exit saying why not)."""
+    for line in p.stdout:
+        m = re.search(r"live view at (http://\S+/)", line)
+        if m:
+            return m.group(1)
+    raise SystemExit(f"no view URL: {p.stderr.read()}")
+
+
 def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None) -> dict:
     out = workdir / tag
     cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
@@ -169,15 +178,7 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     stats: dict = {}
     if page is not None:
-        url = None
-        for line in p.stdout:
-            m = re.search(r"live view at (http://\S+/)", line)
-            if m:
-                url = m.group(1)
-                break
-        if url is None:
-            raise SystemExit(f"no view URL: {p.stderr.read()}")
-        page.goto(url)
+        page.goto(read_view_url(p))
         shown0 = 0
 
         def poll() -> None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import statistics
 import subprocess
@@ -32,7 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from view import CHROMIUM_ARGS, browser_executable  # noqa: E402
+from view import CHROMIUM_ARGS, browser_executable, read_view_url  # noqa: E402
 
 
 def chromium_cpu_by_type(root: int) -> dict[str, float]:
@@ -82,14 +81,7 @@ def profile_once(src: Path, duration: float, nice: int, config: str | None, tmp:
            "--out", tempfile.mkdtemp(dir=tmp), "--overwrite", "--view", "0"] + (["--config", config] if config else [])
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, PYTHONPATH=str(src)))
-    url = None
-    for line in p.stdout:
-        m = re.search(r"live view at (http://\S+/)", line)
-        if m:
-            url = m.group(1)
-            break
-    if url is None:
-        raise SystemExit(f"no view URL: {p.stderr.read()}")
+    url = read_view_url(p)
     ws_log: list[tuple[float, bool, int]] = []        # (monotonic, binary, bytes)
     lock = threading.Lock()
 

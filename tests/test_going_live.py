@@ -36,11 +36,10 @@ from urbop.vision.sources import CameraSource, CaptureClock, PacedSource, open_l
 
 from conftest import SRC, controller_log
 
-# The in-process runs below keep their twin at normal priority (run --sim gives its own twin
-# SCHED_FIFO 30): with it under SCHED_FIFO, in a full suite an in-process run (its loop in the
-# pytest process) went 0.5 s without a command and the twin's watchdog stopped the program,
-# 2 suites of 3; not explained yet (issue 13).
-TWIN: dict = {}
+# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
+# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
+# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
+# the program; not explained yet (issue 13).
 
 # A 640x360 camera with the first-session envelope (3 deg, 20 deg/s).
 SMALL = ("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
@@ -73,7 +72,7 @@ def rig(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto", pstop_unlock_delay_s=0.0, **TWIN) as v:
+    with VurcProcess(host="auto", pstop_unlock_delay_s=0.0) as v:
         yield v
 
 

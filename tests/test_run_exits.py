@@ -35,11 +35,10 @@ from conftest import SRC, controller_log, small_camera_overrides
 from test_robot_run import rig_setup
 from test_run_sim import rig_parts, rows, start_run, wait_for_rows
 
-# The in-process runs below keep their twin at normal priority (run --sim gives its own twin
-# SCHED_FIFO 30): with it under SCHED_FIFO, in a full suite an in-process run (its loop in the
-# pytest process) went 0.5 s without a command and the twin's watchdog stopped the program,
-# 2 suites of 3; not explained yet (issue 13).
-TWIN: dict = {}
+# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
+# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
+# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
+# the program; not explained yet (issue 13).
 FIFO = fifo_permitted()
 
 LEVEL_DEG = 0.5          # issue 18: every exit with a reachable arm within 0.5 deg of level
@@ -85,7 +84,7 @@ def envelope_figures(out: Path) -> tuple[float, float]:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto", **TWIN) as v:
+    with VurcProcess(host="auto") as v:
         yield v
 
 

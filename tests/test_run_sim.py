@@ -32,11 +32,10 @@ from urbop.vision.detector import BallDetector, DetectorConfig
 from conftest import SRC, controller_log, small_camera_overrides
 from test_robot_run import GarbageDetector
 
-# The in-process runs below keep their twin at normal priority (run --sim gives its own twin
-# SCHED_FIFO 30): with it under SCHED_FIFO, in a full suite an in-process run (its loop in the
-# pytest process) went 0.5 s without a command and the twin's watchdog stopped the program,
-# 2 suites of 3; not explained yet (issue 13).
-TWIN: dict = {}
+# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
+# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
+# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
+# the program; not explained yet (issue 13).
 FIFO = fifo_permitted()
 
 SMALL = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
@@ -222,7 +221,7 @@ def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path
 # -- in-process runs against one virtual controller ------------------------------------------
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto", **TWIN) as v:
+    with VurcProcess(host="auto") as v:
         yield v
 
 

@@ -25,8 +25,6 @@ from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
 from conftest import SRC, run_cli
 from test_run_sim import assert_poses_inside_envelope
 
-# the twin's controller as run --sim starts it (SCHED_FIFO where permitted)
-TWIN = {"rt_priority": TWIN_RT_PRIORITY, "rt_if_permitted": True}
 
 SMALL = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
 # Trial 0 (Kp 70 in the paper's unit) throws the ball off the plate in about a second (the
@@ -156,7 +154,7 @@ def rehearsal(tmp_path_factory) -> dict:
     images.mkdir()
     for i in range(90):                                    # 3 s of a ball at rest at (60, 10) mm
         cv2.imwrite(str(images / f"{i:04d}.png"), cam.render([BALL_M], i))
-    with VurcProcess(host="auto", **TWIN) as v:
+    with VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as v:   # as sweep --sim
         yield {"dir": d, "cfg": cfg, "cal": cal, "hsv": hsv, "images": images, "vurc": v}
 
 

@@ -15,6 +15,7 @@ taken in, a controller cycle passes, and only then does the clear arrive.
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -36,6 +37,22 @@ def wait_for(pred, timeout=3.0, what=""):
             return
         time.sleep(0.001)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+@contextlib.contextmanager
+def serving(wrapper):
+    """An in-process server on a free loopback address, its selector wrapped by ``wrapper``,
+    its loop in a thread; yields (host, server, wrapper)."""
+    host = free_host(fault_port=30100)
+    server = Server(VurcOptions(host=host))
+    w = wrapper(server)
+    loop = threading.Thread(target=server.serve_forever, daemon=True)
+    loop.start()
+    try:
+        yield host, server, w
+    finally:
+        server.running = False
+        loop.join(5.0)
 
 
 class HoldAfterScript:
@@ -62,13 +79,8 @@ class HoldAfterScript:
 
 
 def test_a_register_cleared_right_after_the_script_was_sent_is_in_place_when_it_starts():
-    host = free_host(fault_port=30100)
-    server = Server(VurcOptions(host=host))
-    hold = HoldAfterScript(server)
-    loop = threading.Thread(target=server.serve_forever, daemon=True)
-    loop.start()
-    ctrl = server.ctrl
-    try:
+    with serving(HoldAfterScript) as (host, server, hold):
+        ctrl = server.ctrl
         with RtdeProbe(host) as rtde, socket.create_connection((host, 30003), timeout=3.0) as script:
             assert rtde.negotiate()
             setup = rtde.setup_inputs([REG])
@@ -89,22 +101,14 @@ def test_a_register_cleared_right_after_the_script_was_sent_is_in_place_when_it_
             assert isinstance(ctrl.program, ControlProgram) and ctrl.runtime_state == PLAYING, log[-6:]
             assert ctrl.in_int[24] == 0
             assert started - sent >= PROGRAM_START_S
-    finally:
-        server.running = False
-        loop.join(5.0)
 
 
 def test_a_stop_while_a_program_is_starting_stops_it_too():
     """ur_rtde re-uploads its script by itself after a lost link; urbop then stops the program
     through a fresh dashboard connection. A stop that comes while the script is still starting
     must leave nothing running afterwards (it once left the script PLAYING)."""
-    host = free_host(fault_port=30100)
-    server = Server(VurcOptions(host=host))
-    hold = HoldAfterScript(server)
-    loop = threading.Thread(target=server.serve_forever, daemon=True)
-    loop.start()
-    ctrl = server.ctrl
-    try:
+    with serving(HoldAfterScript) as (host, server, hold):
+        ctrl = server.ctrl
         with socket.create_connection((host, 29999), timeout=3.0) as dash, \
                 socket.create_connection((host, 30003), timeout=3.0) as script:
             f = dash.makefile("rwb")
@@ -119,9 +123,6 @@ def test_a_stop_while_a_program_is_starting_stops_it_too():
             time.sleep(2 * PROGRAM_START_S)
             assert ctrl.program is None and not ctrl.starting and ctrl.runtime_state != PLAYING
             assert any("not started: stopped from the dashboard" in text for _, text in ctrl.log)
-    finally:
-        server.running = False
-        loop.join(5.0)
 
 
 class HoldThenDashboardFirst:
@@ -146,13 +147,8 @@ class HoldThenDashboardFirst:
 def test_a_stop_read_with_a_script_sent_before_it_stops_that_script():
     """A client that sent a program and died, then urbop's "stop" on a fresh dashboard
     connection: both waiting in one wake-up, the program must not start after the stop."""
-    host = free_host(fault_port=30100)
-    server = Server(VurcOptions(host=host))
-    order = HoldThenDashboardFirst(server)
-    loop = threading.Thread(target=server.serve_forever, daemon=True)
-    loop.start()
-    ctrl = server.ctrl
-    try:
+    with serving(HoldThenDashboardFirst) as (host, server, order):
+        ctrl = server.ctrl
         with socket.create_connection((host, 29999), timeout=3.0) as dash, \
                 socket.create_connection((host, 30003), timeout=3.0) as script:
             f = dash.makefile("rwb")
@@ -166,6 +162,3 @@ def test_a_stop_read_with_a_script_sent_before_it_stops_that_script():
             assert f.readline().decode().strip() == "Stopped"
             time.sleep(2 * PROGRAM_START_S)
             assert ctrl.program is None and ctrl.runtime_state != PLAYING, [t for _, t in ctrl.log][-4:]
-    finally:
-        server.running = False
-        loop.join(5.0)

@@ -158,8 +158,7 @@ def run(args: argparse.Namespace) -> int:
                                   f"or CAP_SYS_NICE); leave out --rt-priority") from None
             scheduling = "normal (SCHED_FIFO not permitted)"
     server = Server(opts, out=None if args.quiet else sys.stdout,
-                    parent_pid=os.getppid() if args.exit_with_parent else None)
-    server.scheduling = scheduling
+                    parent_pid=os.getppid() if args.exit_with_parent else None, scheduling=scheduling)
     stopped_by: list[int] = []
 
     def stop(signum, frame):

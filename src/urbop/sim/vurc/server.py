@@ -436,7 +436,8 @@ class FaultConn(Conn):
 class Server:
     """Listens on the controller's ports of one loopback address and runs the 500 Hz loop."""
 
-    def __init__(self, options: VurcOptions, out: TextIO | None = None, parent_pid: int | None = None) -> None:
+    def __init__(self, options: VurcOptions, out: TextIO | None = None, parent_pid: int | None = None,
+                 scheduling: str = "normal") -> None:
         self.options = options
         self.parent_pid = parent_pid
         self.host = check_loopback(options.host)
@@ -449,7 +450,7 @@ class Server:
         self._ids = 0
         self.out = out
         self.setups: list[dict] = []
-        self.scheduling = "normal"          # what the process got (set by `urbop vurc`)
+        self.scheduling = scheduling        # what the process got (for the side channel's hello)
         self.started_at = time.monotonic()
         kinds: list[tuple[int, type[Conn]]] = [(RTDE_PORT, RtdeConn), (DASHBOARD_PORT, DashboardConn)]
         kinds += [(p, ScriptConn) for p in SCRIPT_PORTS]
