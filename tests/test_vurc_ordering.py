@@ -125,6 +125,15 @@ def test_a_stop_while_a_program_is_starting_stops_it_too():
             assert any("not started: stopped from the dashboard" in text for _, text in ctrl.log)
 
 
+def accepted(server: Server, kind: str) -> bool:
+    """The server loop has accepted a connection of ``kind`` (its set of connections changes
+    under the loop thread; a read that met a change just says not yet)."""
+    try:
+        return any(c.kind == kind for c in list(server.conns))
+    except RuntimeError:
+        return False
+
+
 class HoldThenDashboardFirst:
     """Wraps the server loop's selector: held while ``hold`` is set (the client's messages pile
     up); then the dashboard's events come first, the worst order for a stop."""
@@ -153,6 +162,10 @@ def test_a_stop_read_with_a_script_sent_before_it_stops_that_script():
                 socket.create_connection((host, 30003), timeout=3.0) as script:
             f = dash.makefile("rwb")
             f.readline()                                            # the welcome line
+            # the script's connection accepted first: in one wake-up with a connection still
+            # to accept, the stop would come before the program's socket is even known (the
+            # CI failure of this test once), which is not the case this test is about
+            wait_for(lambda: accepted(server, "script"), what="the script connection to be accepted")
             order.hold.set()
             wait_for(order.held.is_set, what="the server loop to hold")
             script.sendall(MINI.encode())                           # the program, then the stop
