@@ -212,6 +212,42 @@ class _CornerArm(SimArm):
         return ok
 
 
+def test_the_run_keeps_the_heap_made_before_it_out_of_its_garbage_collections():
+    """A full collection walks every tracked object holding the interpreter lock, and the
+    streamer (which kicks the robot's 0.5 s watchdog) waits meanwhile: in the test session's
+    heap such collections took up to 450 ms. During the run the objects made before it are
+    frozen; afterwards they are collected as before."""
+    import gc
+
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    before = [[i] for i in range(200_000)]       # a caller's large heap
+    seen = []
+
+    class Camera:
+        n = 0
+
+        def read(self):
+            self.n += 1
+            if self.n == 5:
+                seen.append(gc.get_freeze_count())
+            return src.read() if self.n <= 20 else None
+
+        def close(self):
+            pass
+
+    assert gc.get_freeze_count() == 0
+    rig.start()
+    try:
+        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=10.0)
+    finally:
+        rig.stop()
+    assert res.reason == "end of source" and arm.stopped
+    assert seen and seen[0] >= len(before)       # frozen during the run
+    assert gc.get_freeze_count() == 0            # and given back after it
+
+
 @pytest.mark.parametrize("answers, stop, error, text", [
     ([False, False], False, SafetyError, "is outside its safety limits"),
     ([False], True, RobotError, "checking the envelope with the robot: protective stop"),

@@ -116,7 +116,7 @@ def test_a_dropped_connection_leaves_no_robot_program_running(vurc):
         finally:
             rig.stop()
             try:
-                recv.disconnect()
+                recv.close()
             except RuntimeError:
                 pass
             arm.disconnect()
@@ -168,7 +168,7 @@ def test_the_end_of_the_source_levels_the_plate_before_the_stop(vurc):
                            on_tick=ticks.append)
         finally:
             rig.stop()
-            recv.disconnect()
+            recv.close()
             arm.disconnect()
         assert res.reason == "end of source", f"{res.error}\n{controller_log(vurc)}"
         assert res.streamer["levelled"] is True, res.streamer["level"]

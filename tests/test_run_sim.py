@@ -24,7 +24,7 @@ from urbop.control.controller import make_controller
 from urbop.robot.arm import URRtdeArm
 from urbop.robot.run import home_geometry, run_loop
 from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
-from urbop.sim.rig import RigCamera, SimRig
+from urbop.sim.rig import ArmPoseReader, RigCamera, SimRig
 from urbop.sim.vurc.faults import FaultClient
 from urbop.sim.vurc.launcher import VurcProcess, fifo_permitted, free_host
 from urbop.vision.detector import BallDetector, DetectorConfig
@@ -226,12 +226,16 @@ def vurc():
 
 
 def rig_parts(cfg, host: str):
-    import rtde_receive
+    """The parts of an in-process live run, made as ``urbop run --sim`` makes them. The rig
+    reads the arm's pose with urbop's own RTDE reader, as run --sim does, not with an
+    in-process ur_rtde interface: destroying one holds the interpreter lock for 0.5 s (its
+    destructor's fixed wait), and collected as garbage during a later in-process run it once
+    silenced that run's streamer long enough for the robot's watchdog to stop it."""
     arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
     arm.connect()
-    recv = rtde_receive.RTDEReceiveInterface(host)
+    recv = ArmPoseReader(host, cfg.robot.rtde_frequency_hz)
     geom = home_geometry(cfg, arm.state().tcp_pose)
-    rig = SimRig(cfg, lambda: geom.tilt_of_tcp_pose(recv.getActualTCPPose()), (0.06, 0.0))
+    rig = SimRig(cfg, lambda: geom.tilt_of_tcp_pose(recv.pose()), (0.06, 0.0))
     cam = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=3)
     cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
     hsv = synthetic_hsv(cfg.render, cal)
@@ -248,7 +252,7 @@ def test_garbage_detections_never_leave_the_envelope_on_the_real_client(vurc):
                        controller=make_controller(cfg), duration_s=2.5, on_tick=ticks.append)
     finally:
         rig.stop()
-        recv.disconnect()
+        recv.close()
         arm.disconnect()
     assert res.reason == "duration", f"{res.error}\n{controller_log(vurc)}"
     lim = math.radians(cfg.limits.max_tilt_deg) + 1e-9
@@ -285,7 +289,7 @@ def test_a_slow_camera_does_not_slow_the_streamer(vurc):
                        controller=make_controller(cfg), duration_s=2.0, on_started=rig.release)
     finally:
         rig.stop()
-        recv.disconnect()
+        recv.close()
         arm.disconnect()
     elapsed = res.ended_s - res.started_s
     assert res.frames <= 12                                   # the camera really was slow
@@ -313,7 +317,7 @@ def test_a_protective_stop_leaves_the_arm_stopped():
                            controller=make_controller(cfg), duration_s=10.0, on_started=started)
         finally:
             rig.stop()
-            recv.disconnect()
+            recv.close()
             arm.disconnect()
         assert res.reason == "error" and "protective stop" in res.error
         assert res.ended_s - res.started_s < 2.0       # seen within a tick, not at the end
@@ -325,12 +329,11 @@ def test_a_protective_stop_leaves_the_arm_stopped():
 def test_dry_run_uploads_no_program_and_commands_nothing():
     cfg = load_config(overrides=small_camera_overrides())
     with VurcProcess(host="auto") as own:
-        import rtde_receive
         arm = URRtdeArm(own.host, control=False)
         arm.connect()
-        recv = rtde_receive.RTDEReceiveInterface(own.host)
+        recv = ArmPoseReader(own.host)
         geom = home_geometry(cfg, arm.state().tcp_pose)
-        rig = SimRig(cfg, lambda: geom.tilt_of_tcp_pose(recv.getActualTCPPose()), (0.06, 0.0))
+        rig = SimRig(cfg, lambda: geom.tilt_of_tcp_pose(recv.pose()), (0.06, 0.0))
         cam = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=3)
         cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
         hsv = synthetic_hsv(cfg.render, cal)
@@ -343,7 +346,7 @@ def test_dry_run_uploads_no_program_and_commands_nothing():
                            on_started=rig.release)
         finally:
             rig.stop()
-            recv.disconnect()
+            recv.close()
             arm.disconnect()
         assert res.reason == "duration"
         assert ticks and all(t.pose is not None and not t.sent for t in ticks)   # poses computed, logged

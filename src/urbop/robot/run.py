@@ -12,6 +12,7 @@ arm (servoStop/stopL, stopScript); the caller disconnects and closes the record.
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
@@ -161,6 +162,21 @@ def install_sigterm() -> Callable[[], None]:
     return lambda: signal.signal(signal.SIGTERM, old)
 
 
+def freeze_heap() -> None:
+    """Collect the garbage made before the run, and keep what is left out of the run's
+    collections (until ``gc.unfreeze()``, which run_loop calls on its way out).
+
+    A garbage collection holds the interpreter lock, and the streamer's thread (whose commands
+    kick the robot's 0.5 s watchdog) cannot run meanwhile. Measured in the test session with a
+    ``gc.callbacks`` timer: full collections of its heap took 100-450 ms, one collection took
+    2.0 s (it ran finalizers: an in-process ur_rtde interface's destructor alone waits 0.5 s
+    holding the lock), and in-process live runs went 0.5 s without a command and the
+    watchdog stopped them (two suites in a row). Collected here, before the watchdog starts,
+    and frozen, the collections during the run see only what the run made."""
+    gc.collect()
+    gc.freeze()
+
+
 def _check_corner_with_robot(arm: Arm, pose: np.ndarray, max_tilt_deg: float) -> None:
     """The robot's own verdict on one corner of the envelope. ur_rtde answers False both when
     the pose is outside the limits and when the command did not complete (the control script
@@ -223,6 +239,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
     last_seen = None
     lost_reported = False
     next_status = 0.0
+    freeze_heap()
     result.started_s = time.monotonic()
     try:
         streamer.start()
@@ -326,6 +343,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
                     result.reason = "interrupted"
         finally:
             restore()
+            gc.unfreeze()
         result.ended_s = time.monotonic()
         if streamer.error is not None and not result.error:
             result.reason = "error"
