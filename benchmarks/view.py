@@ -178,7 +178,8 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     stats: dict = {}
     if page is not None:
-        page.goto(read_view_url(p))
+        url = read_view_url(p)
+        page.goto(url)
         shown0 = 0
 
         def poll() -> None:
@@ -210,7 +211,9 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
             "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
             "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats,
-            "realtime": (s["streamer"].get("realtime"), s["streamer"].get("client_realtime")),
+            "realtime": (s["streamer"].get("realtime"), s["streamer"].get("client_realtime"),
+                         s["streamer"].get("loop_realtime", "not asked"),
+                         (s.get("virtual_controller") or {}).get("scheduling", "?")),
             # CPU of urbop with its virtual controller and ur_rtde worker, and of the browser, per
             # second of the run (cores busy).
             "urbop_cores": (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / s["duration_s"],
@@ -314,9 +317,9 @@ def main() -> None:
     print(f"  {'the browser CPU (cores)':30s}" + "".join(
         f" {med[k]['browser_cores']:>24.2f}" if isinstance(CONDITIONS[k][1], tuple) else f" {'-':>24s}" for k in done))
     rt = {r["realtime"] for k in done for r in res[k]}
-    print(f"  urbop's streamer thread / ur_rtde worker got: {'; '.join(f'{x} / {y}' for x, y in sorted(rt, key=str))} "
-          f"(the loop thread, the twin's renderer and the virtual controller: normal scheduling at this script's "
-          f"nice, {os.nice(0)})")
+    print(f"  urbop's streamer thread / ur_rtde worker / the loop's frame-to-mailbox path / the virtual controller got: "
+          f"{'; '.join(' / '.join(str(v) for v in r) for r in sorted(rt, key=str))} (the rest of the loop thread "
+          f"and the twin's renderer: normal scheduling at this script's nice, {os.nice(0)})")
     for k in done:
         if not isinstance(CONDITIONS[k][1], tuple):
             continue
