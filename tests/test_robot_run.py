@@ -248,6 +248,58 @@ def test_the_run_keeps_the_heap_made_before_it_out_of_its_garbage_collections():
     assert gc.get_freeze_count() == 0            # and given back after it
 
 
+def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
+    """[robot] loop_rt_priority: detection and the controller run under SCHED_FIFO where the OS
+    permits it; the rest of each frame (the record's hooks, which may start threads that would
+    inherit it) and everything after the run at the thread's own scheduling."""
+    import os
+
+    from urbop.sim.vurc.launcher import fifo_permitted
+
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    inner = make_controller(cfg)
+    in_update, in_hook = [], []
+
+    class Watching:
+        def reset(self):
+            inner.reset()
+
+        def update(self, meas):
+            in_update.append((os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0),
+                              os.sched_getparam(0).sched_priority))
+            return inner.update(meas)
+
+    def on_frame(row, frame):
+        in_hook.append(os.sched_getscheduler(0))
+
+    class Camera:
+        n = 0
+
+        def read(self):
+            self.n += 1
+            return src.read() if self.n <= 15 else None
+
+        def close(self):
+            pass
+
+    before = os.sched_getscheduler(0)
+    rig.start()
+    try:
+        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=Watching(), duration_s=10.0, on_frame=on_frame)
+    finally:
+        rig.stop()
+    assert res.reason == "end of source" and len(in_update) == 15
+    assert set(in_hook) == {before} and os.sched_getscheduler(0) == before
+    if fifo_permitted():
+        assert set(in_update) == {(os.SCHED_FIFO, cfg.robot.loop_rt_priority)}
+        assert res.streamer["loop_realtime"] == f"SCHED_FIFO {cfg.robot.loop_rt_priority}"
+    else:
+        assert set(in_update) == {(before, 0)}
+        assert res.streamer["loop_realtime"].startswith("not granted")
+
+
 @pytest.mark.parametrize("answers, stop, error, text", [
     ([False, False], False, SafetyError, "is outside its safety limits"),
     ([False], True, RobotError, "checking the envelope with the robot: protective stop"),

@@ -166,6 +166,7 @@ class RobotConfig:
     rtde_frequency_hz: float = _f(500.0, lo=1.0, hi=500.0)
     move_command: str = _f("ramp", choices=("ramp", "servol", "movel"))
     rt_priority: int = _f(20, lo=0, hi=99)                               # streamer thread SCHED_FIFO (0: off)
+    loop_rt_priority: int = _f(10, lo=0, hi=99)                          # the 30 Hz loop's thread, below the streamer (0: off)
     stream_hz: float = _f(125.0, lo=10.0, hi=500.0)                      # ramp streaming and read-back rate
     servo_gain: float = _f(2000.0, lo=100.0, hi=2000.0)                  # servo mode (lookahead: [actuator])
     servo_ramp_s: float = _f(0.0, lo=0.0, hi=1.0)                       # servo mode: ramp each new tilt in

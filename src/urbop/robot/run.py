@@ -30,6 +30,7 @@ from urbop.loop.schema import run_frame_row
 from urbop.loop.step import LEVEL, TRACK, LoopStep, mailbox_decision
 from urbop.robot.arm import Arm
 from urbop.robot.geometry import PlateGeometry, tool_offset, pose_to_matrix
+from urbop.robot.realtime import RaisedSection
 from urbop.robot.safety import EnvelopeLimits, SafetyEnvelope, inclination_rad
 from urbop.robot.streamer import Streamer, StreamTiming, TickRecord, TiltMailbox, lateness_stats
 from urbop.vision.calibration import PlateCalibration
@@ -240,6 +241,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
     lost_reported = False
     next_status = 0.0
     freeze_heap()
+    raised = RaisedSection(cfg.robot.loop_rt_priority)    # frame -> mailbox, above other programs
     result.started_s = time.monotonic()
     try:
         streamer.start()
@@ -264,6 +266,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
                 result.reason = "end of source"
                 event("camera", {"message": "the frame source ended"})
                 break
+            raised.enter()
             t_proc0 = frame.available_s
             if not math.isfinite(t_proc0):
                 t_proc0 = time.monotonic()
@@ -283,6 +286,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
             out = controller.update(meas)
             mode, sent_tilt = mailbox_decision(xy is not None, frame.t_s, last_seen, hold_s, out.tilt_rad)
             mailbox.put(sent_tilt, mode, frame.t_s)
+            raised.leave()
             if mode == TRACK:
                 last_seen = frame.t_s
                 if lost_reported:
@@ -324,6 +328,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
         result.error = str(exc)
         event("error", {"message": str(exc)})
     finally:
+        raised.leave()
         try:
             try:
                 # Every exit levels the plate first where the arm is reachable (the streamer
@@ -353,6 +358,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
         result.streamer = {"mode": timing.mode, "period_s": timing.period_s, "tick_s": timing.tick_s,
                            "command": timing.command, "realtime": streamer.realtime,
                            "client_realtime": getattr(arm, "worker_realtime", ""),
+                           "loop_realtime": raised.granted or "not asked (the run ended first)",
                            "first_command_s": streamer.first_command_s,
                            "ticks": s.ticks, "sent": s.sent,
                            "overruns": s.overruns, "lateness": lateness_stats(streamer.lateness_s),
