@@ -198,7 +198,7 @@ def _trial_line(plan, trial, n: int, total: int) -> str:
 def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *, place_timeout_s: float,
             quiet: bool) -> TrialOutcome:
     """One trial through the live path (see the module doc); ``out`` gets a urbop run's files."""
-    from urbop.commands.run import _connect_and_check, _make_arm, _summary, _Writers
+    from urbop.commands.run import _connect_and_check, _make_arm, _save_controller_log, _summary, _Writers
     from urbop.control.controller import make_controller
     from urbop.experiments.metrics import trial_metrics
     from urbop.robot.placement import wait_for_ball
@@ -264,6 +264,8 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
                 arm.disconnect()
             finally:
                 rig.geom = None
+                if rig.vurc is not None:
+                    _save_controller_log(rig.vurc, out)    # the twin's own account of the trial
         summary = _summary(cfg, result, sim_rig, live=sim_rig is None, controller=controller)
         summary["start_mm"] = list(start_mm)
         summary["placed_at_mm"] = [1000 * v for v in placed.xy_m]
