@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 
+NORMAL_SCHEDULING = (getattr(os, "SCHED_OTHER", 0), 0)    # for restore_scheduling: lower a thread to normal
+
 
 def request_fifo(priority: int) -> str:
     """Ask SCHED_FIFO at ``priority`` for the calling thread (Linux: pid 0 is the calling

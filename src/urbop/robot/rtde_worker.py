@@ -24,7 +24,7 @@ import threading
 import time
 from multiprocessing.connection import Connection
 
-from urbop.robot.realtime import request_fifo
+from urbop.robot.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
 
 
 class Worker:
@@ -48,8 +48,11 @@ class Worker:
             import rtde_control     # only when needed: a read-only connect (pre-flight) stays quick
             self.c = rtde_control.RTDEControlInterface(host, frequency_hz)
         self._host, self._frequency_hz = host, frequency_hz
-        # ur_rtde's own threads exist now and keep normal scheduling; only the thread that
-        # relays the streamer's commands is raised, as the streamer's own thread is.
+        # ur_rtde's own threads made so far keep normal scheduling; the thread that relays the
+        # streamer's commands is raised, as the streamer's own thread is. URRtdeArm connects
+        # read-only here and makes the control interface afterwards (start_control), from this
+        # raised thread: that interface's thread inherits the raise (seen in /proc,
+        # tests/test_worker_scheduling.py).
         return request_fifo(rt_priority)
 
     def start_control(self) -> None:
@@ -126,6 +129,13 @@ class Worker:
         c = self.c
         if c is None:
             return
+        # The stop is not on the streamer's clock (the plate was levelled before it), and each
+        # of these calls starts with ur_rtde's wait for the control script's "ready", a loop that
+        # never sleeps, reading what the control interface's thread (SCHED_FIFO, as this one)
+        # last received: this thread waits at normal scheduling, below the thread it waits on,
+        # rather than beside it at the same priority. (Reasoned; the rare "did not answer stop
+        # within 3 s" of issue 13 is not reproduced, so not shown to be this.)
+        restore_scheduling(NORMAL_SCHEDULING)
         for call in (lambda: c.servoStop(2.0), lambda: c.stopL(2.0), c.stopScript):
             try:
                 call()
