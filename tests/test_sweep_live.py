@@ -158,7 +158,10 @@ def rehearsal(tmp_path_factory) -> dict:
     cam = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=4)
     images = d / "images"
     images.mkdir()
-    for i in range(90):                                    # 3 s of a ball at rest at (60, 10) mm
+    # 8 s of a ball at rest at (60, 10) mm: the recording plays from its first read (the wait
+    # for rest), and the connection and the pre-flight come before the trial (with 3 s, a
+    # loaded machine once had it end before the trial's first frame)
+    for i in range(240):
         cv2.imwrite(str(images / f"{i:04d}.png"), cam.render([BALL_M], i))
     with VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as v:   # as sweep --sim
         yield {"dir": d, "cfg": cfg, "cal": cal, "hsv": hsv, "images": images, "vurc": v}
@@ -185,6 +188,21 @@ def test_sweep_robot_ip_waits_for_the_ball_at_rest_then_runs_the_live_path(rehea
     s = _check_trial_stopped_level(out / "trials" / "0000", rehearsal["cfg"])
     assert s["reason"] == "duration" and s["live"] is True
     assert len(rehearsal["vurc"].faults.programs()) == programs + 1       # one trial, one program
+
+
+@pytest.mark.realtime
+def test_a_camera_that_ends_during_a_trial_is_a_one_line_error_and_no_row(rehearsal, tmp_path):
+    short = dict(rehearsal, images=tmp_path / "short")
+    short["images"].mkdir()
+    for f in sorted(rehearsal["images"].iterdir())[:45]:              # 1.5 s: ends inside the 20 s trial
+        (short["images"] / f.name).write_bytes(f.read_bytes())
+    out = tmp_path / "arm"
+    p = _arm_sweep(short, out, "--starts", "60,10", "--duration", "20")
+    assert p.returncode == 1, (p.stdout, p.stderr)
+    assert p.stderr.count("\n") == 1 and "the camera ended" in p.stderr and "not counted" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr
+    assert not (out / "results.csv").exists() or _rows(out / "results.csv") == []
+    _check_trial_stopped_level(out / "trials" / "0000", rehearsal["cfg"])
 
 
 @pytest.mark.realtime

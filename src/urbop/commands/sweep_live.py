@@ -276,6 +276,12 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
                 source.close()
             sim_rig.stop()
     outcome = TrialOutcome(result.reason, result.error, summary=summary)
+    if result.reason == "end of source":
+        # A camera that ends during a trial is a fault, not a result (a recording used as the
+        # camera once ran out before the trial's first frame: a row of nothing but NaN).
+        got = result.rows[-1]["t_s"] if result.rows else 0.0
+        return TrialOutcome("error", f"the camera ended {got:.1f} s into the trial (of {cfg.sim.duration_s:g} s; "
+                                     f"{result.frames} frames): the trial is not counted", summary=summary)
     if result.reason in ("interrupted", "terminated", "error"):
         return outcome
     # The trial's trace from its start: the twin's true ball with --sim, the tracked ball on the arm.
