@@ -220,3 +220,22 @@ def test_ctrl_c_in_a_per_trial_sweep_on_one_worker_is_not_a_finished_trial(cli, 
     assert 0 < len(first) < 12
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["finished"] == len(first)
+
+
+def test_the_plots_skip_a_trial_that_left_no_samples(tmp_path):
+    """A trial that ended before its first sample (its trace empty) is left out of the time and
+    path plots instead of ending the sweep with a traceback (seen once in a live sweep)."""
+    from urbop.experiments.plots import plot_paths, plot_time
+    from urbop.experiments.sweep import make_plan, parse_set
+
+    from urbop.config import load_config
+
+    plan = make_plan(load_config(), [parse_set("kp=0.1,0.2")], [(60.0, 0.0)], 1)
+    good = np.array([[0.0, 0.06, 0.0], [0.5, 0.03, 0.0], [1.0, 0.0, 0.0]])
+    empty = np.zeros((0, 3))
+    traces = {plan.trials[0].index: empty, plan.trials[1].index: good}
+    assert plot_time(tmp_path / "t.png", plan, traces, 0, "t") and (tmp_path / "t.png").exists()
+    assert plot_paths(tmp_path / "p.png", plan, traces, 0, "p") and (tmp_path / "p.png").exists()
+    only_empty = {plan.trials[0].index: empty}
+    assert not plot_time(tmp_path / "t2.png", plan, only_empty, 0, "t")
+    assert not plot_paths(tmp_path / "p2.png", plan, only_empty, 0, "p")

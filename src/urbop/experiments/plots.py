@@ -48,7 +48,7 @@ def plot_time(path: Path, plan: SweepPlan, traces: dict[int, np.ndarray], which:
     """x and y (mm) against time, one trace per value of parameter ``which``."""
     plt = _plt()
     p = plan.params[which]
-    trials = [t for t in one_param_trials(plan, which, start_index) if t.index in traces]
+    trials = [t for t in one_param_trials(plan, which, start_index) if len(traces.get(t.index, ()))]
     if not trials:
         return False
     fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True, constrained_layout=True)
@@ -81,7 +81,8 @@ def plot_paths(path: Path, plan: SweepPlan, traces: dict[int, np.ndarray], which
     """The ball's path on the plate per value (Fig. 9), from every start, seed 0."""
     plt = _plt()
     p = plan.params[which]
-    per_start = [[t for t in one_param_trials(plan, which, k) if t.index in traces] for k in range(len(plan.starts_mm))]
+    per_start = [[t for t in one_param_trials(plan, which, k) if len(traces.get(t.index, ()))]
+                 for k in range(len(plan.starts_mm))]
     if not any(per_start):
         return False
     values = sorted({t.values[which] for ts in per_start for t in ts})
