@@ -68,7 +68,7 @@ def test_sweep_sim_stops_at_a_lost_ball_without_a_terminal_and_resume_yes_runs_t
     cfg = load_config(_small(tmp_path))
     p = _sweep(tmp_path, "--sim", "--quiet", *GRID, "--duration", "3", "--out", str(out))
     # No terminal to ask and no --yes: the sweep stops after the trial that lost the ball.
-    assert p.returncode == 1, (p.stdout, p.stderr, _twin_logs(out))
+    assert p.returncode == 1, f"stdout:\n{p.stdout}\nstderr:\n{p.stderr}\n{_twin_logs(out)}"
     assert p.stderr.count("\n") == 1 and "lost the ball" in p.stderr and "no terminal" in p.stderr
     assert "--resume" in p.stderr and "Traceback" not in p.stderr
     rows = _rows(out / "results.csv")
@@ -82,7 +82,7 @@ def test_sweep_sim_stops_at_a_lost_ball_without_a_terminal_and_resume_yes_runs_t
     assert s["stopped"] == "ball lost"
     # --resume --yes runs only the trial that is left, on the same schema.
     p = _sweep(tmp_path, "--sim", "--quiet", *GRID, "--duration", "3", "--out", str(out), "--resume", "--yes")
-    assert p.returncode == 0, (p.stdout, p.stderr, _twin_logs(out))
+    assert p.returncode == 0, f"stdout:\n{p.stdout}\nstderr:\n{p.stderr}\n{_twin_logs(out)}"
     rows = _rows(out / "results.csv")
     assert sorted(r["trial"] for r in rows) == ["0", "1"]
     r1 = next(r for r in rows if r["trial"] == "1")
@@ -114,7 +114,7 @@ def test_sweep_sim_asks_on_the_terminal_after_a_lost_ball_and_enter_goes_on(tmp_
     finally:
         os.close(slave)
         os.close(master)
-    assert p.returncode == 0, (p.stdout, p.stderr, _twin_logs(out))
+    assert p.returncode == 0, f"stdout:\n{p.stdout}\nstderr:\n{p.stderr}\n{_twin_logs(out)}"
     assert (out / "trials" / "0000" / "controller_log.txt").exists()
     assert "trial #0 lost the ball: put the ball back; Enter runs the next trial" in p.stdout
     assert sorted(r["trial"] for r in _rows(out / "results.csv")) == ["0", "1"]

@@ -152,7 +152,7 @@ class _Rig:
             if self.sim:
                 from urbop.commands.run import check_sim_host
                 from urbop.sim.camera import synthetic_calibration, synthetic_hsv
-                from urbop.sim.rig import ArmPoseReader
+                from urbop.sim.rig import TWIN_WORLD_RT_PRIORITY, ArmPoseReader
                 from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
 
                 self.cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
@@ -160,7 +160,7 @@ class _Rig:
                 host = check_sim_host(args.sim_host) if args.sim_host else free_host()
                 self.vurc = VurcProcess(host=host, rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True).__enter__()
                 self.host = self.vurc.host
-                self.recv = ArmPoseReader(self.host, cfg.robot.rtde_frequency_hz)
+                self.recv = ArmPoseReader(self.host, cfg.robot.rtde_frequency_hz, rt_priority=TWIN_WORLD_RT_PRIORITY)
                 print(f"urbop sweep --sim: virtual UR3e controller on {self.host}; camera {cfg.camera.width_px}x"
                       f"{cfg.camera.height_px} at {cfg.camera.fps:g} Hz; the twin places the ball at each start")
             else:
@@ -216,10 +216,10 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
     try:
         if rig.sim:
             from urbop.sim.camera import SyntheticCamera
-            from urbop.sim.rig import RigCamera, SimRig
+            from urbop.sim.rig import TWIN_WORLD_RT_PRIORITY, RigCamera, SimRig
 
             # The twin holds the ball at the start until the loop starts (as a hand would).
-            sim_rig = SimRig(cfg, rig.tilt, start_m)
+            sim_rig = SimRig(cfg, rig.tilt, start_m, rt_priority=TWIN_WORLD_RT_PRIORITY)
             source = RigCamera(sim_rig, SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render,
                                                         seed=cfg.sim.seed), cfg.camera.fps)
             sim_rig.start()
@@ -296,6 +296,10 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
         seen_rows = [r for r in result.rows if r["found"]]
         trace = np.array([[r["t_s"], r["x_m"], r["y_m"]] for r in seen_rows], dtype=float).reshape(-1, 3)
         lost_at = None
+    if sim_rig is not None and not len(trace):
+        # No sample of the twin's ball between the release and the last frame: nothing to judge.
+        return TrialOutcome("error", f"the trial left no sample of the ball ({result.frames} frames processed, "
+                                     f"ended: {result.reason}): the trial is not counted", summary=summary)
     if result.reason == "ball lost":
         lost_at = float(trace[-1, 0]) if len(trace) else 0.0
     m = trial_metrics(trace[:, 0], trace[:, 1], trace[:, 2], sp, cfg.sim.duration_s, lost_at,
