@@ -18,7 +18,6 @@ to the browser process's own CPU; the renderer's figure is the page's.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import statistics

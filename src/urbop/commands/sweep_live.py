@@ -20,7 +20,6 @@ continues). Ctrl-C ends the trial running (levelled, stopped; not counted) and t
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from dataclasses import dataclass, field
