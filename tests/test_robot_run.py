@@ -32,6 +32,16 @@ def rig_setup(cfg, start=(0.06, 0.02)):
     return arm, geom, rig, RigCamera(rig, cam, cfg.camera.fps), cal, BallDetector(DetectorConfig(hsv.hsv, hsv.radius_px))
 
 
+def run_on_rig(cfg, arm, geom, rig, cal, det, source, *, controller=None, duration_s=10.0, **hooks):
+    """run_loop on the in-process twin, the rig's physics running meanwhile."""
+    rig.start()
+    try:
+        return run_loop(cfg, source=source, arm=arm, geometry=geom, detector=det, calibration=cal,
+                        controller=controller or make_controller(cfg), duration_s=duration_s, **hooks)
+    finally:
+        rig.stop()
+
+
 @pytest.mark.realtime
 def test_the_loop_balances_the_ball_and_stops_the_arm():
     cfg = load_config(overrides=small_camera_overrides())
@@ -186,12 +196,7 @@ def test_a_signal_whose_exception_a_finalizer_dropped_still_ends_the_run(sig, re
         def close(self):
             pass
 
-    rig.start()
-    try:
-        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
-                       controller=make_controller(cfg), duration_s=3.0)
-    finally:
-        rig.stop()
+    res = run_on_rig(cfg, arm, geom, rig, cal, det, Camera(), duration_s=3.0)
     assert len(dropped) == 1                  # the signal's exception was indeed dropped
     assert res.reason == reason and 10 <= res.frames <= 11 and arm.stopped
 
@@ -237,12 +242,7 @@ def test_the_run_keeps_the_heap_made_before_it_out_of_its_garbage_collections():
             pass
 
     assert gc.get_freeze_count() == 0
-    rig.start()
-    try:
-        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
-                       controller=make_controller(cfg), duration_s=10.0)
-    finally:
-        rig.stop()
+    res = run_on_rig(cfg, arm, geom, rig, cal, det, Camera())
     assert res.reason == "end of source" and arm.stopped
     assert seen and seen[0] >= len(before)       # frozen during the run
     assert gc.get_freeze_count() == 0            # and given back after it
@@ -284,12 +284,7 @@ def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
             pass
 
     before = os.sched_getscheduler(0)
-    rig.start()
-    try:
-        res = run_loop(cfg, source=Camera(), arm=arm, geometry=geom, detector=det, calibration=cal,
-                       controller=Watching(), duration_s=10.0, on_frame=on_frame)
-    finally:
-        rig.stop()
+    res = run_on_rig(cfg, arm, geom, rig, cal, det, Camera(), controller=Watching(), on_frame=on_frame)
     assert res.reason == "end of source" and len(in_update) == 15
     assert set(in_hook) == {before} and os.sched_getscheduler(0) == before
     if fifo_permitted():
