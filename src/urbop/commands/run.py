@@ -286,7 +286,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
     from urbop.control.controller import make_controller
     from urbop.robot.run import print_status, run_loop
     from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
-    from urbop.sim.rig import TWIN_WORLD_RT_PRIORITY, ArmPoseReader, RigCamera, SimRig
+    from urbop.sim.rig import ArmPoseReader, RigCamera, SimRig
     from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
     from urbop.vision.calibration import load_calibration, load_hsv
     from urbop.vision.detector import BallDetector, DetectorConfig
@@ -314,10 +314,9 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
                 _write_failure_summary(out, exc)
                 raise
             # The rig reads the arm's actual pose on its own connection, as a separate sensor would.
-            recv = ArmPoseReader(vurc.host, cfg.robot.rtde_frequency_hz, rt_priority=TWIN_WORLD_RT_PRIORITY)
+            recv = ArmPoseReader(vurc.host, cfg.robot.rtde_frequency_hz)
             rig = SimRig(cfg, lambda: geom.tilt_of_tcp_pose(recv.pose()), start,
-                         (cfg.sim.start_velocity_mm_s[0] / 1000.0, cfg.sim.start_velocity_mm_s[1] / 1000.0),
-                         rt_priority=TWIN_WORLD_RT_PRIORITY)
+                         (cfg.sim.start_velocity_mm_s[0] / 1000.0, cfg.sim.start_velocity_mm_s[1] / 1000.0))
             camera = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=cfg.sim.seed)
             source = RigCamera(rig, camera, cfg.camera.fps)
             rig.start()
@@ -353,8 +352,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
             arm.disconnect()
             _save_controller_log(vurc, out)
     summary = _summary(cfg, result, rig, live=False, controller=controller)
-    summary["virtual_controller"] = {"host": vurc.host, "scheduling": vurc.scheduling,
-                                  "world_scheduling": rig.realtime if rig is not None else "not started"}
+    summary["virtual_controller"] = {"host": vurc.host, "scheduling": vurc.scheduling}
     if dry is not None:
         summary.update(dry.summary(cfg, geom))
         dry.plot(out / "dry_run.png", cfg, geom)

@@ -23,7 +23,6 @@ from typing import Callable
 
 
 from urbop.config import Config
-from urbop.robot.realtime import request_fifo
 from urbop.sim import plant
 from urbop.sim.camera import SyntheticCamera
 from urbop.vision.sources import Frame, SourceInfo, _Base
@@ -39,13 +38,6 @@ class RigSample:
     tilt_x_rad: float
     tilt_y_rad: float
 
-# The twin's world (the ball's physics, and the sensor that tells it the arm's pose) in `run
-# --sim` and `sweep --sim`: SCHED_FIFO where permitted, below urbop's loop (10), streamer (20)
-# and the twin's controller (30). A real ball does not wait for a browser: at normal priority
-# these threads, preempted by another program while they held the interpreter lock, also held
-# up urbop's raised loop and streamer, which is the twin's cost, not the product's.
-TWIN_WORLD_RT_PRIORITY = 5
-
 
 class SimRig:
     """Real-time ball physics following a tilt source.
@@ -56,10 +48,8 @@ class SimRig:
 
     def __init__(self, cfg: Config, tilt_source: Callable[[], tuple[float, float]],
                  start_xy_m: tuple[float, float], start_v_mps: tuple[float, float] = (0.0, 0.0),
-                 history_hz: float = 200.0, rt_priority: int = 0) -> None:
+                 history_hz: float = 200.0) -> None:
         self.cfg = cfg
-        self.rt_priority = rt_priority
-        self.realtime = "off"
         from urbop.sim.truth import twin_truth
 
         # The twin's world: [mismatch] applied (inertia, friction, level error); the controller
@@ -100,7 +90,6 @@ class SimRig:
             return self._state, self._tilt
 
     def _run(self) -> None:
-        self.realtime = request_fifo(self.rt_priority)
         dt = self.cfg.sim.physics_dt_s
         last = time.monotonic()
         prev_tilt = None
@@ -191,10 +180,8 @@ class ArmPoseReader:
     can crash their process when the controller drops the connection, and the rig lives in
     the run's process. If the stream ends, the last pose stays (the run reports the fault)."""
 
-    def __init__(self, host: str, frequency_hz: float = 500.0, timeout_s: float = 3.0, rt_priority: int = 0) -> None:
+    def __init__(self, host: str, frequency_hz: float = 500.0, timeout_s: float = 3.0) -> None:
         from urbop.sim.vurc.rtdeclient import RtdeProbe
-
-        self.rt_priority = rt_priority
 
         self._probe = RtdeProbe(host, timeout_s=timeout_s)
         self._probe.negotiate()
@@ -211,7 +198,6 @@ class ArmPoseReader:
         return self._pose
 
     def _run(self) -> None:
-        request_fifo(self.rt_priority)
         try:
             while not self._stop.is_set():
                 _, data = self._probe.next_data()
