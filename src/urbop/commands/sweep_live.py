@@ -151,7 +151,7 @@ class _Rig:
             if self.sim:
                 from urbop.commands.run import check_sim_host
                 from urbop.sim.camera import synthetic_calibration, synthetic_hsv
-                from urbop.sim.rig import TWIN_WORLD_RT_PRIORITY, ArmPoseReader
+                from urbop.sim.rig import ArmPoseReader
                 from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
 
                 self.cal = synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
@@ -159,7 +159,7 @@ class _Rig:
                 host = check_sim_host(args.sim_host) if args.sim_host else free_host()
                 self.vurc = VurcProcess(host=host, rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True).__enter__()
                 self.host = self.vurc.host
-                self.recv = ArmPoseReader(self.host, cfg.robot.rtde_frequency_hz, rt_priority=TWIN_WORLD_RT_PRIORITY)
+                self.recv = ArmPoseReader(self.host, cfg.robot.rtde_frequency_hz)
                 print(f"urbop sweep --sim: virtual UR3e controller on {self.host}; camera {cfg.camera.width_px}x"
                       f"{cfg.camera.height_px} at {cfg.camera.fps:g} Hz; the twin places the ball at each start")
             else:
@@ -215,10 +215,10 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
     try:
         if rig.sim:
             from urbop.sim.camera import SyntheticCamera
-            from urbop.sim.rig import TWIN_WORLD_RT_PRIORITY, RigCamera, SimRig
+            from urbop.sim.rig import RigCamera, SimRig
 
             # The twin holds the ball at the start until the loop starts (as a hand would).
-            sim_rig = SimRig(cfg, rig.tilt, start_m, rt_priority=TWIN_WORLD_RT_PRIORITY)
+            sim_rig = SimRig(cfg, rig.tilt, start_m)
             source = RigCamera(sim_rig, SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render,
                                                         seed=cfg.sim.seed), cfg.camera.fps)
             sim_rig.start()
