@@ -141,6 +141,41 @@ def test_sigterm_closes_a_sim_record_and_it_replays_exactly(tmp_path):
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["compare"]["identical"]
 
 
+def test_a_sigterm_whose_exception_a_finalizer_dropped_still_ends_a_recorded_sim(tmp_path, monkeypatch):
+    """Python drops a signal's exception raised inside a finalizer; the recorded sim still ends
+    at the next frame, its record closed as terminated (under load one ran on after SIGTERM)."""
+    from urbop.commands.sim import run_and_write
+    from urbop.config import load_config
+    from urbop.record.writer import RecordWriter
+
+    (tmp_path / "small.toml").write_text(SMALL_TOML)
+    cfg = load_config(tmp_path / "small.toml", overrides={"sim.duration_s": 20.0})
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+
+    class SignalInFinalizer:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10000):      # the handler runs here, inside the finalizer
+                pass
+
+    step = RecordWriter.step
+    calls = []
+
+    def stepping(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 10:
+            SignalInFinalizer()          # made and dropped at once: its finalizer runs now
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(RecordWriter, "step", stepping)
+    result = run_and_write(cfg, tmp_path / "out", record=tmp_path / "rec")
+    assert dropped == [KeyboardInterrupt]                  # the signal's exception was indeed dropped
+    assert result.interrupted and 10 <= len(calls) <= 12
+    rec = open_record(tmp_path / "rec")
+    assert rec.meta["closed"] and not rec.meta["complete"] and rec.meta["end_reason"] == "terminated"
+
+
 def test_a_killed_sim_leaves_a_record_that_replays_with_partial(tmp_path, capsys):
     (tmp_path / "small.toml").write_text(SMALL_TOML)
     proc = spawn("sim", "--config", tmp_path / "small.toml", "--duration", 600, "--record", tmp_path / "rec",

@@ -116,12 +116,23 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
     restore = _sigterm_interrupts(terminated) if rec is not None else (lambda: None)
     if rec is not None:
         rec.event("started", {"duration_s": cfg.sim.duration_s, "seed": cfg.sim.seed}, 0.0)
+
+    def checked(hook):
+        # A SIGTERM is noted as well as raised: Python drops a signal's exception raised inside
+        # a finalizer, and a recorded sim once ran on after its SIGTERM. Every frame (and every
+        # simulated second) looks at the note.
+        def call(*a):
+            if terminated["by"]:
+                raise KeyboardInterrupt
+            return hook(*a)
+        return call
+
     try:
         with CsvRowWriter(out / "trajectory.csv", SIM_COLUMNS) as writer:
             try:
                 result = simulate(cfg, on_row=writer.write, on_frame=on_frame if sink is not None else None,
-                                  progress=progress.update, calibration=calibration,
-                                  on_step=rec.step if rec is not None else None, actuator_phase_s=phase_s)
+                                  progress=checked(progress.update), calibration=calibration,
+                                  on_step=checked(rec.step) if rec is not None else None, actuator_phase_s=phase_s)
             finally:
                 if sink is not None:
                     sink.close()
