@@ -141,9 +141,11 @@ def test_sigterm_closes_a_sim_record_and_it_replays_exactly(tmp_path):
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["compare"]["identical"]
 
 
-def test_a_sigterm_whose_exception_a_finalizer_dropped_still_ends_a_recorded_sim(tmp_path, monkeypatch):
-    """Python drops a signal's exception raised inside a finalizer; the recorded sim still ends
-    at the next frame, its record closed as terminated (under load one ran on after SIGTERM)."""
+def test_a_sigterm_that_comes_inside_a_finalizer_still_ends_a_recorded_sim(tmp_path, monkeypatch):
+    """A signal handler that raises lands wherever the main thread is; inside a finalizer the
+    exception is dropped (the sim ran its whole 20 s). The recorded sim's handlers only note the
+    signal: nothing is raised inside the finalizer, and the sim ends at its next frame, the record
+    closed as terminated."""
     from urbop.commands.sim import run_and_write
     from urbop.config import load_config
     from urbop.record.writer import RecordWriter
@@ -170,7 +172,7 @@ def test_a_sigterm_whose_exception_a_finalizer_dropped_still_ends_a_recorded_sim
 
     monkeypatch.setattr(RecordWriter, "step", stepping)
     result = run_and_write(cfg, tmp_path / "out", record=tmp_path / "rec")
-    assert dropped == [KeyboardInterrupt]                  # the signal's exception was indeed dropped
+    assert dropped == []                                   # nothing raised inside the finalizer
     assert result.interrupted and 10 <= len(calls) <= 12
     rec = open_record(tmp_path / "rec")
     assert rec.meta["closed"] and not rec.meta["complete"] and rec.meta["end_reason"] == "terminated"

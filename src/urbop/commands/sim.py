@@ -117,22 +117,12 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
     if rec is not None:
         rec.event("started", {"duration_s": cfg.sim.duration_s, "seed": cfg.sim.seed}, 0.0)
 
-    def checked(hook):
-        # A SIGTERM is noted as well as raised: Python drops a signal's exception raised inside
-        # a finalizer, and a recorded sim once ran on after its SIGTERM. Every frame (and every
-        # simulated second) looks at the note.
-        def call(*a):
-            if terminated["by"]:
-                raise KeyboardInterrupt
-            return hook(*a)
-        return call
-
     try:
         with CsvRowWriter(out / "trajectory.csv", SIM_COLUMNS) as writer:
             try:
                 result = simulate(cfg, on_row=writer.write, on_frame=on_frame if sink is not None else None,
-                                  progress=checked(progress.update), calibration=calibration,
-                                  on_step=checked(rec.step) if rec is not None else None, actuator_phase_s=phase_s)
+                                  progress=stop_when_noted(terminated, progress.update), calibration=calibration,
+                                  on_step=stop_when_noted(terminated, rec.step) if rec is not None else None, actuator_phase_s=phase_s)
             finally:
                 if sink is not None:
                     sink.close()
@@ -188,7 +178,13 @@ def _open_record(cfg: Config, folder: Path):
 
 def _sigterm_interrupts(flag: dict):
     """While a record is being written, SIGTERM stops the simulation as Ctrl-C does (so the
-    record is closed and says so). Returns a function restoring the old handler."""
+    record is closed and says so). Returns a function restoring the old handlers.
+
+    Both signals are only noted here (``flag["by"]``), and the simulation raises at its next
+    frame (``run_and_write``'s hooks look at the note): an exception raised by a handler lands
+    at whatever bytecode runs next, inside a finalizer it is dropped, and a recorded sim under
+    load once hung for good after its SIGTERM with its video thread waiting on an empty queue and
+    the main thread joining it (py-spy showed both)."""
     import signal
     import threading
 
@@ -196,11 +192,25 @@ def _sigterm_interrupts(flag: dict):
         return lambda: None
 
     def handler(signum, frame):  # noqa: ARG001
-        flag["by"] = "terminated"
-        raise KeyboardInterrupt
+        flag["by"] = flag["by"] or ("terminated" if signum == signal.SIGTERM else "interrupted")
 
-    old = signal.signal(signal.SIGTERM, handler)
-    return lambda: signal.signal(signal.SIGTERM, old)
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def restore() -> None:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return restore
+
+
+def stop_when_noted(flag: dict, hook):
+    """``hook``, preceded by a look at the note of _sigterm_interrupts: with a signal noted, the
+    simulation stops there (KeyboardInterrupt, which the simulation loops catch) at a frame's
+    boundary, not wherever a handler's exception would have landed."""
+    def call(*a):
+        if flag["by"]:
+            raise KeyboardInterrupt
+        return hook(*a)
+    return call
 
 
 def summary_dict(result: "SimResult", cfg: Config) -> dict[str, Any]:
