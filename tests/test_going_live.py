@@ -39,7 +39,8 @@ from conftest import SRC, controller_log
 # The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
 # run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
 # (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
-# the program; not explained yet (issue 13).
+# the program. That was the garbage collector of the pytest process holding the interpreter
+# lock, not the twin's priority (run_loop now collects and freezes the heap first: freeze_heap).
 
 # A 640x360 camera with the first-session envelope (3 deg, 20 deg/s).
 SMALL = ("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"

@@ -112,17 +112,16 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
             sink.write(annotate(frame, bool(row["found"]), row["u_px"], row["v_px"], row["r_px"], lines,
                                 (row["true_u_px"], row["true_v_px"])))
 
-    terminated = {"by": ""}
-    restore = _sigterm_interrupts(terminated) if rec is not None else (lambda: None)
+    signals, restore = stop_signals(rec)
     if rec is not None:
         rec.event("started", {"duration_s": cfg.sim.duration_s, "seed": cfg.sim.seed}, 0.0)
-
     try:
         with CsvRowWriter(out / "trajectory.csv", SIM_COLUMNS) as writer:
             try:
                 result = simulate(cfg, on_row=writer.write, on_frame=on_frame if sink is not None else None,
-                                  progress=stop_when_noted(terminated, progress.update), calibration=calibration,
-                                  on_step=stop_when_noted(terminated, rec.step) if rec is not None else None, actuator_phase_s=phase_s)
+                                  progress=stop_when_noted(signals, progress.update), calibration=calibration,
+                                  on_step=stop_when_noted(signals, rec.step) if rec is not None else None,
+                                  actuator_phase_s=phase_s)
             finally:
                 if sink is not None:
                     sink.close()
@@ -130,7 +129,7 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
         summary = summary_dict(result, cfg)
         write_json_atomic(out / "summary.json", summary)
         if rec is not None:
-            close_record(rec, result, summary, terminated)
+            close_record(rec, result, summary, signals)
     finally:
         restore()
         close_record_on_error(rec)
@@ -138,12 +137,12 @@ def run_and_write(cfg: Config, out: Path, *, video: bool = False, record: Path |
     return result
 
 
-def close_record(rec, result, summary: dict, terminated: dict) -> None:
+def close_record(rec, result, summary: dict, signals) -> None:
     """A simulation's record, closed at its end: why it ended (fell off, duration, Ctrl-C or
     SIGTERM), the summary, complete unless interrupted (also for the servo rig's sim)."""
     if result.fell_off:
         rec.event("ball fell off", {}, result.fell_off_at_s)
-    reason = (terminated["by"] or "interrupted") if result.interrupted else (
+    reason = (signals.reason or "interrupted") if result.interrupted else (
         "fell off" if result.fell_off else "duration")
     rec.event("stopped", {"reason": reason}, result.duration_s)
     rec.close(summary, complete=not result.interrupted, end_reason=reason)
@@ -176,38 +175,22 @@ def _open_record(cfg: Config, folder: Path):
     return rec, cal
 
 
-def _sigterm_interrupts(flag: dict):
-    """While a record is being written, SIGTERM stops the simulation as Ctrl-C does (so the
-    record is closed and says so). Returns a function restoring the old handlers.
+def stop_signals(rec):
+    """While a record is being written, Ctrl-C and SIGTERM stop the simulation at its next frame
+    (so the record is closed and says which): the handlers only note the signal
+    (``StopSignals(raise_at_once=False)``), and :func:`stop_when_noted` looks at the note.
+    Returns (the signals, a function restoring the old handlers)."""
+    from urbop.robot.run import StopSignals
 
-    Both signals are only noted here (``flag["by"]``), and the simulation raises at its next
-    frame (``run_and_write``'s hooks look at the note): an exception raised by a handler lands
-    at whatever bytecode runs next, inside a finalizer it is dropped, and a recorded sim under
-    load once hung for good after its SIGTERM with its video thread waiting on an empty queue and
-    the main thread joining it (py-spy showed both)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def handler(signum, frame):  # noqa: ARG001
-        flag["by"] = flag["by"] or ("terminated" if signum == signal.SIGTERM else "interrupted")
-
-    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
-
-    def restore() -> None:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-    return restore
+    signals = StopSignals(raise_at_once=False)
+    return signals, (signals.install() if rec is not None else (lambda: None))
 
 
-def stop_when_noted(flag: dict, hook):
-    """``hook``, preceded by a look at the note of _sigterm_interrupts: with a signal noted, the
-    simulation stops there (KeyboardInterrupt, which the simulation loops catch) at a frame's
-    boundary, not wherever a handler's exception would have landed."""
+def stop_when_noted(signals, hook):
+    """``hook``, preceded by a look at the noted signals: with one noted, the simulation stops
+    there (KeyboardInterrupt, which the simulation loops catch) at a frame's boundary."""
     def call(*a):
-        if flag["by"]:
+        if signals.received is not None:
             raise KeyboardInterrupt
         return hook(*a)
     return call

@@ -88,28 +88,24 @@ def run_rig(args: argparse.Namespace) -> int:
 def run_rig_and_write(spec, out: Path, *, record: Path | None = None, **kw: Any):
     """Simulate the rig and write trajectory.csv, summary.json and trajectory.png into ``out``;
     with ``record``, a run record for ``urbop replay`` there (described in ``result.extra``)."""
-    from urbop.commands.sim import close_record, close_record_on_error, stop_when_noted
+    from urbop.commands.sim import close_record, close_record_on_error, stop_signals, stop_when_noted
     from urbop.runio import CsvRowWriter, write_json_atomic
     from urbop.sim.servo_rig.loop import RIG_COLUMNS, simulate_rig
 
     out.mkdir(parents=True, exist_ok=True)
     rec = _open_record(spec, record, kw) if record is not None else None
-    terminated = {"by": ""}
-    restore = lambda: None  # noqa: E731
+    signals, restore = stop_signals(rec)
     if rec is not None:
-        from urbop.commands.sim import _sigterm_interrupts
-
-        restore = _sigterm_interrupts(terminated)
         rec.event("started", {"duration_s": kw.get("duration_s"), "seed": kw.get("seed")}, 0.0)
     try:
         with CsvRowWriter(out / "trajectory.csv", RIG_COLUMNS) as writer:
             result = simulate_rig(spec, on_row=writer.write,
-                                  on_step=stop_when_noted(terminated, rec.step) if rec is not None else None, **kw)
+                                  on_step=stop_when_noted(signals, rec.step) if rec is not None else None, **kw)
         summary = rig_summary(result, spec, kw)
         summary["interrupted"] = result.interrupted
         write_json_atomic(out / "summary.json", summary)
         if rec is not None:
-            close_record(rec, result, summary, terminated)
+            close_record(rec, result, summary, signals)
     finally:
         restore()
         close_record_on_error(rec)

@@ -8,17 +8,18 @@ import os
 NORMAL_SCHEDULING = (getattr(os, "SCHED_OTHER", 0), 0)    # for restore_scheduling: lower a thread to normal
 
 
-def request_fifo(priority: int) -> str:
+def request_fifo(priority: int, reset_on_fork: bool = False) -> str:
     """Ask SCHED_FIFO at ``priority`` for the calling thread (Linux: pid 0 is the calling
-    thread only) and say what was obtained; 0 or less asks nothing."""
+    thread only) and say what was obtained; 0 or less asks nothing. ``reset_on_fork``: child
+    processes the thread starts do not inherit it."""
     if priority <= 0:
         return "off"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        flag = getattr(os, "SCHED_RESET_ON_FORK", 0) if reset_on_fork else 0
+        os.sched_setscheduler(0, os.SCHED_FIFO | flag, os.sched_param(priority))
         return f"SCHED_FIFO {priority}"
     except (AttributeError, OSError) as exc:
         return f"not granted ({exc.__class__.__name__}: normal scheduling)"
-
 
 
 class RaisedSection:
@@ -37,19 +38,13 @@ class RaisedSection:
         self.priority = int(priority)
         self.saved = current_scheduling()
         self.granted = "off" if self.priority <= 0 or self.saved is None else ""
-        self._param = os.sched_param(self.priority) if self.priority > 0 else None
         self._raised = False
 
     def enter(self) -> None:
         if self.granted and not self.granted.startswith("SCHED_FIFO"):
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), self._param)
-        except (AttributeError, OSError) as exc:
-            self.granted = f"not granted ({exc.__class__.__name__}: normal scheduling)"
-            return
-        self.granted = f"SCHED_FIFO {self.priority}"
-        self._raised = True
+            return                      # off, or refused once
+        self.granted = request_fifo(self.priority, reset_on_fork=True)
+        self._raised = self.granted.startswith("SCHED_FIFO")
 
     def leave(self) -> None:
         if self._raised:

@@ -123,10 +123,21 @@ class StopSignals:
     and one raised inside a finalizer (``__del__``, a weakref callback, a garbage collection)
     is printed and dropped. A run once went on for its whole duration after a SIGINT. So the
     handler notes the signal first, and the loop calls :meth:`check` every frame: a signal whose
-    exception was lost still ends the run, one frame later, the same way."""
+    exception was lost still ends the run, one frame later, the same way.
 
-    def __init__(self) -> None:
+    ``raise_at_once=False`` only notes: for loops that never block long (the batch sims), which
+    then stop at a frame's boundary rather than wherever a handler's exception would land (a
+    recorded sim once hung for good after its SIGTERM: its video thread waiting on an empty
+    queue, the main thread joining it)."""
+
+    def __init__(self, raise_at_once: bool = True) -> None:
         self.received: int | None = None
+        self.raise_at_once = raise_at_once
+
+    @property
+    def reason(self) -> str:
+        """"interrupted" (SIGINT), "terminated" (SIGTERM), or "" (none yet)."""
+        return {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}.get(self.received, "")
 
     def install(self) -> Callable[[], None]:
         """Install the handlers (main thread only); returns a function restoring the old ones."""
@@ -134,8 +145,11 @@ class StopSignals:
             return lambda: None
 
         def handler(signum, frame):  # noqa: ARG001
-            self.received = signum
-            self.check()
+            if self.raise_at_once:
+                self.received = signum
+                self.check()
+            elif self.received is None:
+                self.received = signum          # only noting: the first signal says why
 
         old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
