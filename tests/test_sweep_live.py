@@ -160,11 +160,13 @@ def rehearsal(tmp_path_factory) -> dict:
     cam = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=4)
     images = d / "images"
     images.mkdir()
-    # 8 s of a ball at rest at (60, 10) mm: the recording plays from its first read (the wait
-    # for rest), and the connection and the pre-flight come before the trial (with 3 s, a
-    # loaded machine once had it end before the trial's first frame)
-    for i in range(240):
-        cv2.imwrite(str(images / f"{i:04d}.png"), cam.render([BALL_M], i))
+    # 30 s of a ball at rest at (60, 10) mm. The recording plays from its first read (the wait
+    # for rest) and goes on, as a camera does, while the arm is connected and the pre-flight
+    # runs: that took 2 s idle, but a loaded CI machine used up 8 s of recording before the
+    # trial's first frame. 60 rendered frames (their own noise each), repeated.
+    pictures = [cv2.imencode(".png", cam.render([BALL_M], i))[1].tobytes() for i in range(60)]
+    for i in range(900):
+        (images / f"{i:04d}.png").write_bytes(pictures[i % len(pictures)])
     with VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as v:   # as sweep --sim
         yield {"dir": d, "cfg": cfg, "cal": cal, "hsv": hsv, "images": images, "vurc": v}
 
