@@ -18,7 +18,7 @@ Controllers: the PID with its best gains for that rate (from ``--tune-pid``; 3 H
 configuration defaults), the constrained LQR (defaults), pole placement (defaults), and in
 servo mode the mpc (a plan of tilt ramps at the arm's rate limit, defaults).
 
-    PYTHONPATH=src python benchmarks/controllers.py [--seeds N] [--phases N] [--quick] [--only NAME]
+    PYTHONPATH=src python benchmarks/controllers.py [--seeds N] [--phases N] [--quick] [--only NAME] [--set K=V]
     PYTHONPATH=src python benchmarks/controllers.py --tune-pid coarse|fine [--rate RATE]
     PYTHONPATH=src taskset -c 0 python benchmarks/controllers.py --timing
 
@@ -69,10 +69,14 @@ def period_s(rate: str) -> float:
     return 1.0 / (o["actuator.rate_hz"] if o["actuator.mode"] == "move" else o["actuator.servo_rate_hz"])
 
 
+EXTRA: dict = {}             # --set KEY=VALUE: on top of every controller's configuration
+
+
 def controller_overrides(name: str, rate: str) -> dict:
     o = {"control.controller": name}
     if name == "pid":
         o.update(PID_BEST[rate])
+    o.update(EXTRA)
     return o
 
 
@@ -204,7 +208,13 @@ def main() -> None:
     ap.add_argument("--rate", choices=tuple(RATES), help="only this arm rate")
     ap.add_argument("--timing", action="store_true", help="only the controllers' update time per frame")
     ap.add_argument("--only", choices=CONTROLLERS + SERVO_ONLY, help="one controller (mpc: servo only)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a configuration override for every run (e.g. control.mpc_q_pos_per_m2=2000), as TOML values")
     args = ap.parse_args()
+    import tomllib
+    for item in args.set:
+        key, _, value = item.partition("=")
+        EXTRA[key.strip()] = tomllib.loads(f"v = {value}")["v"]
     seeds, phases = (1, 3) if args.quick else (args.seeds, args.phases)
     t0 = time.perf_counter()
     rates = (args.rate,) if args.rate else tuple(RATES)

@@ -13,6 +13,7 @@ the worst is then "never"), and the median steady-state error (mean |r| over the
 
     PYTHONPATH=src python benchmarks/robustness.py [--phases 8] [--duration 5] [--jobs 2]
         [--only lqr,place,pid] [--cells NAME,...] [--png docs/robustness.png] [--json FILE]
+        [--set KEY=VALUE ...] [--first-seed N]
 
 Prints one table per controller, then a line per target of issue 14 (met / NOT met, with the
 number), and writes the heat map (worst settling to 5 mm per cell and controller).
@@ -72,7 +73,7 @@ def _cell(args: tuple[str, str, dict, int, float]) -> dict:
     from urbop.sim.closedloop import simulate
     from urbop.sim.truth import pickup_period_s
 
-    controller, cell, overrides, phases, duration = args
+    controller, cell, overrides, phases, duration, seed0 = args
     cfg0 = load_config(overrides={**overrides, "control.controller": controller,
                                   "sim.duration_s": duration})
     ctrl = make_controller(cfg0)
@@ -80,7 +81,7 @@ def _cell(args: tuple[str, str, dict, int, float]) -> dict:
     runs = []
     for k in range(phases):
         cfg = load_config(overrides={**overrides, "control.controller": controller,
-                                     "sim.duration_s": duration, "sim.seed": k + 1})
+                                     "sim.duration_s": duration, "sim.seed": seed0 + k})
         r = simulate(cfg, controller=ctrl, actuator_phase_s=k * period / phases)
         m = r.metrics
         runs.append({"phase_s": r.actuator_phase_s, "fell": r.fell_off,
@@ -138,6 +139,8 @@ def main() -> int:
     ap.add_argument("--cells", default=None, help="comma-separated cell names (default: all)")
     ap.add_argument("--png", default="docs/robustness.png")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--first-seed", type=int, default=1,
+                    help="phase k runs seed FIRST+k (default 1; another value checks a setting on runs it was not chosen on)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a configuration override for every cell (e.g. control.kf_bias=true), as TOML values")
     args = ap.parse_args()
@@ -151,7 +154,8 @@ def main() -> int:
         if c not in CELLS:
             print(f"robustness.py: unknown cell {c!r} (known: {', '.join(CELLS)})", file=sys.stderr)
             return 2
-    work = [(c, cell, {**BASE, **CELLS[cell]}, args.phases, args.duration) for c in controllers for cell in cells]
+    work = [(c, cell, {**BASE, **CELLS[cell]}, args.phases, args.duration, args.first_seed)
+            for c in controllers for cell in cells]
     t0 = time.perf_counter()
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -161,7 +165,8 @@ def main() -> int:
     wall = time.perf_counter() - t0
     stats = {(r["controller"], r["cell"]): _stats(r["runs"]) for r in results}
     print(f"robustness: {len(work) * args.phases} runs of {args.duration:g} s in {wall:.0f} s wall "
-          f"(3 Hz moves, released at 80 mm, {args.phases} phases, seeds 1..{args.phases})")
+          f"(3 Hz moves, released at 80 mm, {args.phases} phases, seeds {args.first_seed}.."
+          f"{args.first_seed + args.phases - 1})")
     for c in controllers:
         print(f"\n{c}:")
         print(f"  {'cell':22s} {'held 5mm':>8s} {'1cm med':>8s} {'1cm worst':>9s} {'5mm med':>8s} "

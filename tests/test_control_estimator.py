@@ -16,12 +16,13 @@ K = 3 / 5
 B = ball_gain(K)
 
 
-def scripted_run(targets_deg, seconds=2.0, rolling=0.002, level_error_rad=(0.0, 0.0), start=(0.06, -0.03, 0.0, 0.0)):
+def scripted_run(targets_deg, seconds=2.0, rolling=0.002, level_error_rad=(0.0, 0.0), start=(0.06, -0.03, 0.0, 0.0),
+                 k=K):
     """The sim's arm (3 Hz moves) and plant under a fixed target script; the truth every ms."""
     cfg = load_config()
     dt = 1e-3
     act = TiltActuator(cfg.actuator, cfg.limits, dt)
-    p = plant.PlantParams(k=K, rolling_resistance=rolling, half_x_m=1.0, half_y_m=1.0)
+    p = plant.PlantParams(k=k, rolling_resistance=rolling, half_x_m=1.0, half_y_m=1.0)
     state = start
     truth = []
     n = round(seconds / dt)
@@ -160,6 +161,70 @@ def test_bias_state_finds_a_level_error():
     bias = est.state().bias_mps2
     expected = (B * math.sin(err[0]), B * math.sin(err[1]))
     assert bias == pytest.approx(expected, rel=0.2)
+
+
+def _fold(est, truth, tl, every=33, noise_m=0.0, seed=1):
+    rng = np.random.default_rng(seed)
+    for row in truth[::every]:
+        est.update(row[0], (row[1] + noise_m * rng.standard_normal(), row[2] + noise_m * rng.standard_normal()), tl)
+
+
+def _prediction_error(est, truth, tl, ahead_s=0.5):
+    i = round((est.t_s + ahead_s) * 1000)
+    pred = est.predict(est.t_s + ahead_s, tl)
+    return math.hypot(pred.pos_m[0] - truth[i, 1], pred.pos_m[1] - truth[i, 2])
+
+
+def test_the_friction_state_learns_a_rolling_resistance_three_times_the_models():
+    truth = scripted_run(SCRIPT, seconds=2.0, rolling=0.006)
+    tl = timeline_from(truth)
+    learned = BallEstimator(est_cfg(estimate_friction=True, friction_init_sigma_mps2=0.002 * 9.81))
+    fixed = BallEstimator(est_cfg())
+    for est in (learned, fixed):
+        _fold(est, truth[:1301], tl, noise_m=1e-3)
+    assert learned.friction_decel() == pytest.approx(0.006 * 9.81, rel=0.35)
+    assert fixed.friction_decel() == pytest.approx(0.002 * 9.81)
+    # ... and predicts the ball better for it
+    assert _prediction_error(learned, truth, tl) < 0.5 * _prediction_error(fixed, truth, tl)
+
+
+def test_the_friction_state_is_not_learned_from_a_ball_at_rest_and_outlives_a_track():
+    truth = scripted_run([(0, 0)], seconds=1.0, rolling=0.0, start=(0.02, 0.01, 0.0, 0.0))
+    tl = timeline_from(truth)
+    est = BallEstimator(est_cfg(estimate_friction=True, friction_init_sigma_mps2=0.02))
+    _fold(est, truth, tl, noise_m=1e-3)
+    assert est.friction_decel() == pytest.approx(0.002 * 9.81, rel=0.01)   # a ball at rest tells (almost) nothing of it
+    # A rolling track teaches it; the next track (the ball put back) starts from what was learned.
+    rolling = scripted_run(SCRIPT, seconds=1.4, rolling=0.006)
+    tl2 = timeline_from(rolling)
+    est2 = BallEstimator(est_cfg(estimate_friction=True, friction_init_sigma_mps2=0.002 * 9.81))
+    _fold(est2, rolling, tl2)
+    c = est2.friction_decel()
+    assert c > 0.004 * 9.81
+    assert est2.update(rolling[-1][0] + 1.0, (0.0, 0.0), tl2) == "start"   # lost, then a new track
+    assert est2.friction_decel() == pytest.approx(c)
+    est2.reset()
+    assert est2.friction_decel() == pytest.approx(0.002 * 9.81)
+
+
+def test_the_gain_state_learns_a_solid_ball_on_a_shell_model():
+    truth = scripted_run(SCRIPT, seconds=2.0, k=5 / 7)
+    tl = timeline_from(truth)
+    est = BallEstimator(est_cfg(estimate_gain=True, gain_init_sigma=0.15))
+    assert est.gain_scale() == 1.0
+    _fold(est, truth[:1301], tl, noise_m=1e-3)
+    assert est.gain_scale() == pytest.approx((5 / 7) / (3 / 5), rel=0.04)
+    fixed = BallEstimator(est_cfg())
+    _fold(fixed, truth[:1301], tl, noise_m=1e-3)
+    assert _prediction_error(est, truth, tl) < 0.5 * _prediction_error(fixed, truth, tl)
+
+
+def test_the_gain_state_stays_within_its_limits():
+    truth = scripted_run(SCRIPT, seconds=2.0, k=5 / 7)
+    tl = timeline_from(truth)
+    est = BallEstimator(est_cfg(estimate_gain=True, gain_init_sigma=0.5, gain_limits=(0.9, 1.1)))
+    _fold(est, truth[:1301], tl)
+    assert est.gain_scale() == pytest.approx(1.1)
 
 
 def test_the_plan_from_the_streamers_report_is_what_the_arm_does():

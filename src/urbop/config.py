@@ -123,8 +123,16 @@ class ControlConfig:
     kf_init_speed_sigma_mps: float = _f(0.05, lo=0.0, hi=10.0, lo_open=True)
     kf_gate_sigma: float = _f(6.0, lo=1.0, hi=1000.0)
     kf_reacquire_frames: int = _f(3, lo=1, hi=1000)
-    kf_bias: bool = _f(False)
-    kf_bias_sigma_mps2: float = _f(0.005, lo=0.0, hi=10.0)
+    kf_bias: bool = _f(True)
+    kf_bias_sigma_mps2: float = _f(0.0, lo=0.0, hi=10.0)
+    kf_bias_init_sigma_mps2: float = _f(0.03, lo=0.0, hi=10.0)     # the bias's uncertainty when a track starts
+    kf_friction: bool = _f(False)                                   # learn the rolling resistance (from model_rolling_resistance)
+    kf_friction_init_sigma: float = _f(0.002, lo=0.0, hi=1.0)       # its uncertainty at the start, as a fraction of g
+    kf_friction_sigma: float = _f(0.0, lo=0.0, hi=1.0)              # how fast it may wander (fraction of g per sqrt(s))
+    kf_friction_gate_speed_mps: float = _f(0.02, lo=0.0, hi=10.0)   # learned only while the ball is faster than this
+    kf_gain: bool = _f(True)                                        # learn a scale of the ball's response to tilt
+    kf_gain_init_sigma: float = _f(0.05, lo=0.0, hi=1.0)            # its uncertainty at the start (fraction)
+    kf_latency_bank_s: tuple[float, ...] = _f((0.033, 0.067, 0.1), lo=0.0, hi=1.0, length=(0, 1, 2, 3, 4))                 # place/lqr/mpc: filters assuming this much more camera latency too
     model_rolling_resistance: float = _f(0.002, lo=0.0, hi=0.2)
     friction_compensation: bool = _f(True)
     rest_band_m: float = _f(0.001, lo=0.0, hi=0.05)        # place/lqr: a ball at rest this close is left alone
@@ -134,6 +142,7 @@ class ControlConfig:
     stuck_integral_rad_per_m_s: float = _f(2.0, lo=0.0, hi=100.0)  # place/lqr: tilt learned from the error of a ball at rest (0: off)
     stuck_integral_limit_rad: float = _f(0.03, lo=0.0, hi=0.5)     # ... never more than this
     stuck_speed_mps: float = _f(0.01, lo=0.0, hi=1.0)              # ... learned only while the ball is slower than this
+    stuck_band_m: float = _f(0.015, lo=0.0, hi=0.2)                # ... and closer to the set-point than this
 
 
 @dataclass(frozen=True)

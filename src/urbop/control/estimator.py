@@ -44,9 +44,17 @@ class EstimatorConfig:
     lost_timeout_s: float = 0.5
     estimate_bias: bool = False
     bias_sigma_mps2: float = 0.005     # bias random walk, per sqrt(s)
+    bias_init_sigma_mps2: float = 0.1  # bias uncertainty when a track starts
     rolling_decel_mps2: float = 0.0    # modelled rolling resistance (deceleration, m/s^2)
     rolling_speed_mps: float = 0.005   # the smooth friction of feed-forward and plan fades out below this
     centrifugal_k: float = 0.0         # k of ``k x w^2`` (the plate turning at w); 0: not modelled
+    estimate_friction: bool = False    # learn the rolling resistance (starting from rolling_decel_mps2)
+    friction_init_sigma_mps2: float = 0.02   # its uncertainty before the first track (1 sigma)
+    friction_sigma_mps2: float = 0.0   # how fast it may wander, per sqrt(s) (0: a constant)
+    friction_gate_speed_mps: float = 0.02    # it is learned only while the ball is faster than this
+    estimate_gain: bool = False        # learn a scale of b (a ball that is not the modelled shell, a scale error)
+    gain_init_sigma: float = 0.15      # its uncertainty before the first track (1 sigma, fraction of b)
+    gain_limits: tuple[float, float] = (0.6, 1.6)  # the scale is kept within these
 
     def __post_init__(self) -> None:
         if self.b_mps2_per_rad <= 0:
@@ -170,16 +178,24 @@ class BallEstimator:
 
     def __init__(self, cfg: EstimatorConfig) -> None:
         self.cfg = cfg
-        self.n = 3 if cfg.estimate_bias else 2
+        self.n = 2 + int(cfg.estimate_bias) + int(cfg.estimate_friction) + int(cfg.estimate_gain)
+        self._ib = 2 if cfg.estimate_bias else None                       # index of the bias
+        self._if = 2 + int(cfg.estimate_bias) if cfg.estimate_friction else None   # the rolling resistance
+        self._ik = self.n - 1 if cfg.estimate_gain else None             # the scale of b
         self.reset()
 
     def reset(self) -> None:
-        self.x = np.zeros((2, self.n))            # per axis: [p, v(, bias)]
+        self.x = np.zeros((2, self.n))            # per axis: [p, v(, bias)(, rolling resistance)]
         self.P = np.zeros((2, self.n, self.n))
+        # The learned rolling resistance (m/s^2) and its variance, per axis: a property of the
+        # ball and plate, kept from one track to the next (reset() forgets it).
+        self._fric = [(self.cfg.rolling_decel_mps2, self.cfg.friction_init_sigma_mps2 ** 2)] * 2
+        self._gain = [(1.0, self.cfg.gain_init_sigma ** 2)] * 2       # likewise the scale of b
         self.t_s: float | None = None             # time of the state (last detection used)
         self.tracking = False
         self._rejected: list[tuple[float, XY]] = []
         self.accepted = 0
+        self.last_d2: float | None = None         # the last detection's normalised innovation (2 axes)
         self.outliers = 0
         self.restarts = 0
 
@@ -188,12 +204,35 @@ class BallEstimator:
         """Smooth rolling resistance (m/s^2) for feed-forward: ``c g`` against the velocity
         vector, fading out below ``rolling_speed_mps`` so that noise about zero speed does not
         flip it. (The prediction uses the Coulomb model of the plant instead.)"""
-        c = self.cfg.rolling_decel_mps2
+        c = self.friction_decel()
         speed = math.hypot(vx, vy)
         if c <= 0 or speed <= 0:
             return (0.0, 0.0)
         scale = -c * math.tanh(speed / self.cfg.rolling_speed_mps) / speed
         return (scale * vx, scale * vy)
+
+    def friction_decel(self) -> float:
+        """The rolling resistance (m/s^2) the model uses now: the configured one, or what the
+        filter has learned (the mean of the two axes' estimates, never below zero)."""
+        if self._if is None:
+            return self.cfg.rolling_decel_mps2
+        if self.tracking:
+            return max(0.0, 0.5 * (float(self.x[0, self._if]) + float(self.x[1, self._if])))
+        return max(0.0, 0.5 * (self._fric[0][0] + self._fric[1][0]))
+
+    def gain_scale(self) -> float:
+        """The scale of b the model uses now (1 unless it is learned; the two axes' mean)."""
+        if self._ik is None:
+            return 1.0
+        if self.tracking:
+            return 0.5 * (float(self.x[0, self._ik]) + float(self.x[1, self._ik]))
+        return 0.5 * (self._gain[0][0] + self._gain[1][0])
+
+    def _axis_friction(self, x: np.ndarray) -> tuple[float, float]:
+        if self._if is None:
+            c = self.cfg.rolling_decel_mps2
+            return (c, c)
+        return (max(0.0, float(x[0, self._if])), max(0.0, float(x[1, self._if])))
 
     def _propagate_mean(self, x: np.ndarray, t0: float, t1: float, tilt: TiltTimeline) -> np.ndarray:
         """The state at ``t1`` from ``x`` at ``t0`` under the tilt timeline.
@@ -204,11 +243,14 @@ class BallEstimator:
         """
         if t1 <= t0:
             return x.copy()
-        c = self.cfg.rolling_decel_mps2
+        cx, cy = self._axis_friction(x)
+        c = 0.5 * (cx + cy)
         kc = self.cfg.centrifugal_k
         b = self.cfg.b_mps2_per_rad
         px, vx, py, vy = float(x[0, 0]), float(x[0, 1]), float(x[1, 0]), float(x[1, 1])
-        bx, by = (float(x[0, 2]), float(x[1, 2])) if self.n == 3 else (0.0, 0.0)
+        ib = self._ib
+        bx, by = (float(x[0, ib]), float(x[1, ib])) if ib is not None else (0.0, 0.0)
+        kx, ky = (float(x[0, self._ik]), float(x[1, self._ik])) if self._ik is not None else (1.0, 1.0)
         pieces = max(1, math.ceil((t1 - t0) / 0.01)) if (c > 0 or kc > 0) else 1
         step = (t1 - t0) / pieces
         ta = t0
@@ -218,6 +260,7 @@ class BallEstimator:
             h = tb - ta
             tilt_b = tilt.at(tb)
             (dvx, dvy), (dpx, dpy) = tilt.drive_integrals(ta, tb, b)
+            dvx, dpx, dvy, dpy = kx * dvx, kx * dpx, ky * dvy, ky * dpy
             ox, oy = bx, by                         # centrifugal and bias accelerations
             if kc > 0:
                 wx = (tilt_b[0] - tilt_a[0]) / h
@@ -238,9 +281,9 @@ class BallEstimator:
                     vx = vy = 0.0
                     continue
                 if speed > 0:
-                    fx, fy = -c * vx / speed, -c * vy / speed
+                    fx, fy = -cx * vx / speed, -cy * vy / speed
                 else:
-                    fx, fy = -c * ax / drive, -c * ay / drive
+                    fx, fy = -cx * ax / drive, -cy * ay / drive
             ex, ey = ox + fx, oy + fy
             px += vx * h + dpx + 0.5 * ex * h * h
             py += vy * h + dpy + 0.5 * ey * h * h
@@ -250,16 +293,29 @@ class BallEstimator:
         out[0, 0], out[0, 1], out[1, 0], out[1, 1] = px, vx, py, vy
         return out
 
-    def _transition(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+    def _transition(self, h: float, speed: float = 0.0, share: XY = (0.0, 0.0),
+                    drive: tuple[XY, XY] = ((0.0, 0.0), (0.0, 0.0))) -> tuple[np.ndarray, np.ndarray]:
+        """Per axis, the linearised transition over ``h`` and its process noise. ``share`` is
+        each axis's part of the direction of travel (``v_a / |v|``): how the rolling resistance
+        state acts on that axis (not at all on a ball at rest)."""
         q = self.cfg.accel_sigma_mps2 ** 2
-        if self.n == 2:
-            F = np.array([[1.0, h], [0.0, 1.0]])
-            Q = q * np.array([[h ** 4 / 4, h ** 3 / 2], [h ** 3 / 2, h * h]])
-        else:
-            F = np.array([[1.0, h, 0.5 * h * h], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
-            Q = np.zeros((3, 3))
-            Q[:2, :2] = q * np.array([[h ** 4 / 4, h ** 3 / 2], [h ** 3 / 2, h * h]])
-            Q[2, 2] = self.cfg.bias_sigma_mps2 ** 2 * h
+        n = self.n
+        F = np.zeros((2, n, n))
+        Q = np.zeros((2, n, n))
+        for a in (0, 1):
+            F[a] = np.eye(n)
+            F[a, 0, 1] = h
+            Q[a, :2, :2] = q * np.array([[h ** 4 / 4, h ** 3 / 2], [h ** 3 / 2, h * h]])
+            if self._ib is not None:
+                F[a, 0, self._ib], F[a, 1, self._ib] = 0.5 * h * h, h
+                Q[a, self._ib, self._ib] = self.cfg.bias_sigma_mps2 ** 2 * h
+            if self._if is not None:
+                F[a, 0, self._if], F[a, 1, self._if] = -0.5 * h * h * share[a], -h * share[a]
+                if speed > self.cfg.friction_gate_speed_mps:
+                    Q[a, self._if, self._if] = self.cfg.friction_sigma_mps2 ** 2 * h
+            if self._ik is not None:
+                # The drive over the interval at the model's b (``drive``: (dv, dp) per axis).
+                F[a, 0, self._ik], F[a, 1, self._ik] = drive[1][a], drive[0][a]
         return F, Q
 
     def _start(self, t_s: float, pos: XY, vel: XY, vel_sigma: float) -> None:
@@ -271,8 +327,12 @@ class BallEstimator:
             self.x[axis, 1] = vel[axis]
             self.P[axis, 0, 0] = r
             self.P[axis, 1, 1] = vel_sigma ** 2
-            if self.n == 3:
-                self.P[axis, 2, 2] = (0.5 * self.cfg.b_mps2_per_rad * math.radians(2.0)) ** 2
+            if self._ib is not None:
+                self.P[axis, self._ib, self._ib] = self.cfg.bias_init_sigma_mps2 ** 2
+            if self._if is not None:
+                self.x[axis, self._if], self.P[axis, self._if, self._if] = self._fric[axis]
+            if self._ik is not None:
+                self.x[axis, self._ik], self.P[axis, self._ik, self._ik] = self._gain[axis]
         self.t_s = t_s
         self.tracking = True
         self._rejected.clear()
@@ -301,12 +361,20 @@ class BallEstimator:
             return "stale"
         h = t_s - self.t_s
         xp = self._propagate_mean(self.x, self.t_s, t_s, tilt)
-        F, Q = self._transition(h)
-        Pp = np.einsum("ij,ajk,lk->ail", F, self.P, F) + Q
+        vx0, vy0 = float(self.x[0, 1]), float(self.x[1, 1])
+        speed0 = math.hypot(vx0, vy0)
+        # The friction state is only observed while the ball rolls fast enough to tell it.
+        gate = self.cfg.friction_gate_speed_mps
+        share = (vx0 / speed0, vy0 / speed0) if speed0 > gate else (0.0, 0.0)
+        drive = (tilt.drive_integrals(self.t_s, t_s, self.cfg.b_mps2_per_rad) if self._ik is not None
+                 else ((0.0, 0.0), (0.0, 0.0)))
+        F, Q = self._transition(h, speed0, share, drive)
+        Pp = np.einsum("aij,ajk,alk->ail", F, self.P, F) + Q
         r = self.cfg.meas_sigma_m ** 2
         innov = np.array([xy_m[0] - xp[0, 0], xy_m[1] - xp[1, 0]])
         s = Pp[:, 0, 0] + r
         d2 = float(np.sum(innov * innov / s))
+        self.last_d2 = d2
         if d2 > self.cfg.gate_sigma ** 2:
             self.outliers += 1
             self._rejected.append((t_s, (xy_m[0], xy_m[1])))
@@ -324,6 +392,14 @@ class BallEstimator:
             gain = P[:, 0] / s[axis]
             self.x[axis] = xp[axis] + gain * innov[axis]
             self.P[axis] = P - np.outer(gain, P[0, :])
+            if self._if is not None:
+                # Never less than none: a negative rolling resistance would push the ball on.
+                self.x[axis, self._if] = max(0.0, self.x[axis, self._if])
+                self._fric[axis] = (float(self.x[axis, self._if]), float(self.P[axis, self._if, self._if]))
+            if self._ik is not None:
+                lo, hi = self.cfg.gain_limits
+                self.x[axis, self._ik] = min(hi, max(lo, self.x[axis, self._ik]))
+                self._gain[axis] = (float(self.x[axis, self._ik]), float(self.P[axis, self._ik, self._ik]))
         self.t_s = t_s
         self.accepted += 1
         return "accepted"
@@ -331,7 +407,8 @@ class BallEstimator:
     def state(self) -> BallState:
         if self.t_s is None:
             raise RuntimeError("the estimator has no state yet")
-        bias = (float(self.x[0, 2]), float(self.x[1, 2])) if self.n == 3 else (0.0, 0.0)
+        ib = self._ib
+        bias = (float(self.x[0, ib]), float(self.x[1, ib])) if ib is not None else (0.0, 0.0)
         return BallState(self.t_s, (float(self.x[0, 0]), float(self.x[1, 0])),
                          (float(self.x[0, 1]), float(self.x[1, 1])), bias)
 
@@ -340,7 +417,8 @@ class BallEstimator:
         if self.t_s is None:
             raise RuntimeError("the estimator has no state yet")
         x = self._propagate_mean(self.x, self.t_s, max(t_s, self.t_s), tilt)
-        bias = (float(x[0, 2]), float(x[1, 2])) if self.n == 3 else (0.0, 0.0)
+        ib = self._ib
+        bias = (float(x[0, ib]), float(x[1, ib])) if ib is not None else (0.0, 0.0)
         return BallState(max(t_s, self.t_s), (float(x[0, 0]), float(x[1, 0])),
                          (float(x[0, 1]), float(x[1, 1])), bias)
 

@@ -292,6 +292,7 @@ class StateFeedbackController:
                  lqr_horizon_s: float = 0.0, rest_band_m: float = 0.0, rest_speed_mps: float = 0.0,
                  stuck_integral_rad_per_m_s: float = 0.0, stuck_integral_limit_rad: float = 0.0,
                  stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015,
+                 latency_bank_s: Sequence[float] = (),
                  pickup_period_s: float | None = None) -> None:
         if kind not in ("place", "lqr", "mpc"):
             raise ValueError(f"kind must be 'place', 'lqr' or 'mpc', got {kind!r}")
@@ -342,12 +343,19 @@ class StateFeedbackController:
         # The streamer's own pick-up period (servo mode may stream faster than the frames come):
         # the mpc holds each target from its pick-up to the pick-up after the next frame.
         self.pickup_period_s = pickup_period_s if pickup_period_s else timing.period_s
-        self.estimator = BallEstimator(est)
+        # A bank of filters that differ only in how much more camera latency than configured
+        # they assume (the first assumes none more); the one whose detections surprise it least
+        # (normalised innovations, smoothed over ~0.7 s) is the one the controller uses.
+        self._bank = [(0.0, BallEstimator(est))] + [(float(x), BallEstimator(est)) for x in latency_bank_s if x > 0]
+        self._chosen = 0
         self.timeline = TiltTimeline()
         self.reset()
 
     def reset(self) -> None:
-        self.estimator.reset()
+        for _, e in self._bank:
+            e.reset()
+        self._chosen = 0
+        self._nis = [math.nan] * len(self._bank)
         self.timeline.reset()
         self._t0: float | None = None
         self._targets: list[tuple[float, XY]] = []    # (taken at, target) of the arm
@@ -386,7 +394,7 @@ class StateFeedbackController:
         for when, tilt in committed_knots(self.timing, now, applied, target, taken, t_eff):
             if when > now:
                 self.timeline.append(when, tilt)
-        self.estimator.update(meas.t_s, meas.xy_m, self.timeline, now)
+        self._update_bank(meas, now)
         if self.estimator.lost(now) or self.estimator.t_s is None:
             # No ball (or a stale one): level the plate; the next detection starts a new track.
             return ControlOutput((0.0, 0.0), (math.nan, math.nan), (math.nan, math.nan))
@@ -414,8 +422,43 @@ class StateFeedbackController:
             if when > (self.timeline.last_time_s or -math.inf):
                 self.timeline.append(when, tilt)
         # Forget what no prediction will need again.
-        self.timeline.prune_before(min(self.estimator.t_s, now) - 0.05)
+        oldest = min((e.t_s for _, e in self._bank if e.t_s is not None), default=now)
+        self.timeline.prune_before(min(oldest, now) - 0.05)
         return ControlOutput(cmd, est_now.pos_m, est_now.vel_mps)
+
+    BANK_ALPHA = 0.05          # the innovations' smoothing per detection (~0.7 s at 30 Hz)
+    BANK_SWITCH_RATIO = 0.7    # switch filters when another is this much less surprised (0.5, 0.35: slower
+                               # to leave a wrong latency, camera 100 ms then 2.1-3.0 s)
+
+    @property
+    def estimator(self) -> BallEstimator:
+        return self._bank[self._chosen][1]
+
+    @property
+    def assumed_extra_latency_s(self) -> float:
+        """How much more camera latency than configured the filter in use assumes."""
+        return self._bank[self._chosen][0]
+
+    def _update_bank(self, meas: Measurement, now: float) -> None:
+        alpha = self.BANK_ALPHA
+        for i, (extra, e) in enumerate(self._bank):
+            status = e.update(meas.t_s - extra, meas.xy_m, self.timeline, now)
+            if status == "start":
+                self._nis[i] = math.nan           # a new track: every filter starts afresh
+                continue
+            if status == "accepted" and e.last_d2 is not None:
+                d2 = min(e.last_d2, 50.0)         # one wild frame must not decide it
+            elif status in ("outlier", "restart"):
+                d2 = 50.0                         # a filter that had to reject or restart was wrong
+            else:
+                continue
+            prev = self._nis[i]
+            self._nis[i] = d2 if math.isnan(prev) else (1 - alpha) * prev + alpha * d2
+        if len(self._bank) > 1:
+            cur = self._nis[self._chosen]
+            best = min(range(len(self._bank)), key=lambda i: math.inf if math.isnan(self._nis[i]) else self._nis[i])
+            if not math.isnan(self._nis[best]) and not math.isnan(cur) and self._nis[best] < self.BANK_SWITCH_RATIO * cur:
+                self._chosen = best
 
     def _stuck_offset(self, now: float, est) -> XY:
         """A tilt offset integrated from the position error only while the ball is (nearly) at
@@ -458,9 +501,10 @@ class StateFeedbackController:
         if self.friction_compensation and self.constrained is None:
             # (The constrained LQR plans with the friction instead.)
             roll = self.estimator.rolling(vel[0], vel[1])
+        b = self.b * self.estimator.gain_scale()
         for a in (0, 1):
             need = acc[a] - bias[a] - roll[a]
-            out.append(math.asin(max(-1.0, min(1.0, need / self.b))))
+            out.append(math.asin(max(-1.0, min(1.0, need / b))))
         return (out[0], out[1])
 
     def _lqr_command(self, pickup: float, t_eff: float, u_from: XY) -> XY:
@@ -473,23 +517,26 @@ class StateFeedbackController:
         tilt_now = self.timeline.at(pickup)
         # Each axis's share of the rolling resistance, by the direction of travel.
         speed = math.hypot(*st.vel_mps)
-        c = self.est_cfg.rolling_decel_mps2 if self.friction_compensation else 0.0
+        c = self.estimator.friction_decel() if self.friction_compensation else 0.0
         decel = ((c * abs(st.vel_mps[0]) / speed, c * abs(st.vel_mps[1]) / speed) if speed > 1e-9
                  else (c / math.sqrt(2.0), c / math.sqrt(2.0)))
+        # The design's plant is b tilt; with a learned scale k of b it is designed for the tilt
+        # times k, and the move asked of the arm is the design's divided by k.
+        kap = self.estimator.gain_scale()
         cmd = []
         for a in (0, 1):
             z = [st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a]]
             if model.has_tilt_state:
-                z.append(tilt_now[a] - ff_prev[a])
-            z.extend(p[a] - ff_prev[a] for p in past)
+                z.append(kap * (tilt_now[a] - ff_prev[a]))
+            z.extend(kap * (p[a] - ff_prev[a]) for p in past)
             zv = np.asarray(z)
             if self.constrained is not None:
                 # The bound on the feedback part: the tilt limit less the feed-forward.
                 offset = ff[a]
-                u = self.constrained.first_move(zv, -self.max_tilt - offset, self.max_tilt - offset,
-                                                decel[a], self.est_cfg.rolling_speed_mps)
+                u = self.constrained.first_move(zv, kap * (-self.max_tilt - offset), kap * (self.max_tilt - offset),
+                                                decel[a], self.est_cfg.rolling_speed_mps) / kap
             else:
-                u = -float(self.K @ zv)
+                u = -float(self.K @ zv) / kap
             cmd.append(ff[a] + u)
         if self._ff_by_pickup and abs(self._ff_by_pickup[-1][0] - pickup) < 1e-9:
             self._ff_by_pickup[-1] = (pickup, ff)
@@ -513,14 +560,15 @@ class StateFeedbackController:
         ref = self.setpoint.at(self._rel(t_eff))
         ff = self._ff_tilt(t_eff + T / 2.0, st.bias_mps2, st.vel_mps)
         speed = math.hypot(*st.vel_mps)
-        c = self.est_cfg.rolling_decel_mps2 if self.friction_compensation else 0.0
+        c = self.estimator.friction_decel() if self.friction_compensation else 0.0
         decel = ((c * abs(st.vel_mps[0]) / speed, c * abs(st.vel_mps[1]) / speed) if speed > 1e-9
                  else (c / math.sqrt(2.0), c / math.sqrt(2.0)))
+        kap = self.estimator.gain_scale()      # as in _lqr_command
         cmd = []
         for a in (0, 1):
-            z = np.array([st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a], u_from[a] - ff[a]])
-            u = ff[a] + self.constrained.first_move(z, -self.max_tilt - ff[a], self.max_tilt - ff[a],
-                                                    decel[a], self.est_cfg.rolling_speed_mps)
+            z = np.array([st.pos_m[a] - ref.pos_m[a], st.vel_mps[a] - ref.vel_mps[a], kap * (u_from[a] - ff[a])])
+            u = ff[a] + self.constrained.first_move(z, kap * (-self.max_tilt - ff[a]), kap * (self.max_tilt - ff[a]),
+                                                    decel[a], self.est_cfg.rolling_speed_mps) / kap
             gap = servo_gap_for((u - u_from[a]) * hold / T, hold, self.timing.max_rate_rad_s)
             cmd.append(u_from[a] + gap)
         return (cmd[0], cmd[1])
@@ -548,8 +596,9 @@ class StateFeedbackController:
         st = self.estimator.predict(t_c, hold)
         ref = self.setpoint.at(self._rel(t_c))
         ff = self._ff_tilt(t_c, st.bias_mps2, st.vel_mps)
-        gp, gv = self._g
-        kx, kv = float(self.K[0]), float(self.K[1])
+        kap = self.estimator.gain_scale()      # a learned scale of b: the plant's response is k times
+        gp, gv = kap * self._g[0], kap * self._g[1]
+        kx, kv = float(self.K[0]) / kap, float(self.K[1]) / kap
         cmd = []
         for a in (0, 1):
             ex = st.pos_m[a] - ref.pos_m[a]
@@ -588,6 +637,13 @@ class StateFeedbackController:
                           "gate_sigma": e.gate_sigma, "bias": e.estimate_bias,
                           "rolling_decel_mps2": e.rolling_decel_mps2, "lost_timeout_s": e.lost_timeout_s,
                           "accepted": self.estimator.accepted, "outliers": self.estimator.outliers,
-                          "restarts": self.estimator.restarts}
+                          "restarts": self.estimator.restarts,
+                          # what the filter in use has learned (with the run's end: what a real rig is like)
+                          "learned": {"camera_latency_extra_s": self.assumed_extra_latency_s,
+                                      "latency_bank_s": [x for x, _ in self._bank],
+                                      "gain_scale": self.estimator.gain_scale() if e.estimate_gain else None,
+                                      "rolling_decel_mps2": self.estimator.friction_decel() if e.estimate_friction else None,
+                                      "bias_mps2": (list(self.estimator.state().bias_mps2)
+                                                    if e.estimate_bias and self.estimator.t_s is not None else None)}}
         d["setpoint"] = self.setpoint.describe()
         return d
