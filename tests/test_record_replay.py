@@ -238,3 +238,28 @@ def test_record_helpers_raise_record_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(RecordError, match="not a urbop record"):
         open_record(tmp_path / "empty")
+
+
+def test_a_record_made_before_the_learned_gain_and_latency_bank_replays_as_it_ran(tmp_path):
+    """Issue 14's third round added keys whose defaults change the LQR (the learned gain, the
+    latency bank). A record written before them does not name them; replayed, it must get what
+    urbop did then, not today's defaults (and the user's flags still win)."""
+    import re
+
+    from urbop.config import KEYS_ADDED_LATER
+
+    old = {**SMALL, "sim.duration_s": 2.0, "sim.start_mm": [60.0, -30.0], "control.controller": "lqr",
+           **{k: v for k, v in KEYS_ADDED_LATER.items()}}
+    run_and_write(load_config(overrides=old), tmp_path / "out", record=tmp_path / "rec")
+    conf = tmp_path / "rec" / "config.toml"
+    text = conf.read_text()
+    for dotted in KEYS_ADDED_LATER:
+        key = dotted.split(".", 1)[1]
+        text, n = re.subn(rf"(?m)^{key} = .*\n", "", text)
+        assert n == 1, key
+    conf.write_text(text)                                  # as an older urbop wrote it
+    _, _, cmp = replay(tmp_path / "rec")
+    assert cmp["identical"], cmp["first_difference"]
+    # Today's defaults would not have reproduced it (so the check above can fail):
+    _, _, cmp_now = replay(tmp_path / "rec", {"control.kf_gain": True, "control.kf_latency_bank_s": [0.033, 0.067, 0.1]})
+    assert not cmp_now["identical"]

@@ -398,6 +398,29 @@ def load_config(path: str | Path | None = None,
     return load_config_files([] if path is None else [path], overrides)
 
 
+# Keys added after records were first written, with the value that does what urbop did before
+# the key existed: a record (or any configuration file) that does not name one was made without
+# it, and replays as it ran (issue 14's third round turned the learned gain and the latency
+# bank on by default). The bias prior was 0.5 b sin(2 deg) of a thin shell before it was a key.
+KEYS_ADDED_LATER: dict[str, Any] = {
+    "control.kf_gain": False,
+    "control.kf_latency_bank_s": [],
+    "control.kf_friction": False,
+    "control.kf_bias_init_sigma_mps2": 0.5 * 0.6 * 9.81 * math.radians(2.0),
+}
+
+
+def keys_missing_from(path: "str | Path", keys: "list[str]") -> list[str]:
+    """Which of the dotted ``keys`` the TOML file at ``path`` does not set."""
+    table = read_toml(path)
+    out = []
+    for dotted in keys:
+        section, _, key = dotted.partition(".")
+        if key not in (table.get(section) or {}):
+            out.append(dotted)
+    return out
+
+
 def load_config_files(paths: "list[str | Path]", overrides: Mapping[str, Any] | None = None) -> Config:
     """The defaults, then each file of ``paths`` in turn (later ones win), then ``overrides``.
     (``urbop replay`` layers a record's config.toml, the user's --config and the flags.)"""

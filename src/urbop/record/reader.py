@@ -305,18 +305,28 @@ def record_config(rec: Record, extra_file: str | Path | None, overrides: dict[st
     """The configuration to replay with: the defaults, the record's config.toml, the user's
     --config file, then the flags. A record whose config.toml this urbop cannot read (keys of
     another version) is reported as such."""
-    from urbop.config import load_config_files
+    from urbop.config import KEYS_ADDED_LATER, keys_missing_from, load_config_files
 
     paths: list[Any] = []
+    legacy: dict[str, Any] = {}
     if rec.config_path is not None:
         paths.append(rec.config_path)
+        try:
+            # What the record's urbop did for keys it did not know yet (not what the user's
+            # --config or flags say: those still win).
+            missing = keys_missing_from(rec.config_path, list(KEYS_ADDED_LATER))
+            if extra_file is not None:
+                missing = keys_missing_from(extra_file, missing)
+        except ConfigError as exc:
+            raise RecordError(f"{exc} (the record's configuration or --config)") from None
+        legacy = {k: KEYS_ADDED_LATER[k] for k in missing}
     try:
-        base = load_config_files(paths)
+        base = load_config_files(paths, legacy)
     except ConfigError as exc:
         raise RecordError(f"{exc} (the record's configuration: a record of another urbop version?)") from None
     if extra_file is None and not overrides:
         return base
-    return load_config_files(paths + ([extra_file] if extra_file is not None else []), overrides)
+    return load_config_files(paths + ([extra_file] if extra_file is not None else []), {**legacy, **overrides})
 
 
 def record_calibrations(rec: Record, calibration: str | Path | None, hsv: str | Path | None,
