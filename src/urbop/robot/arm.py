@@ -221,6 +221,7 @@ class URRtdeArm:
         self.log_path = log_path
         self.call_timeout_s = call_timeout_s
         self.commands_sent = 0
+        self._last_safety: ArmState | None = None   # the last state read, if it showed a safety stop
         self.worker_realtime = ""
         self._proc: subprocess.Popen | None = None
         self._conn: Connection | None = None
@@ -364,14 +365,22 @@ class URRtdeArm:
         if self._conn is None and not self._dead:
             raise RobotError("not connected")
         connected, tcp, q, robot_mode, safety_mode, runtime_state, stamp, self.reconnects = self._call("state")
-        return ArmState(t_s=time.monotonic(), tcp_pose=np.array(tcp, dtype=np.float64),
-                        q_rad=np.array(q, dtype=np.float64), robot_mode=robot_mode, safety_mode=safety_mode,
-                        runtime_state=runtime_state, controller_time_s=stamp, connected=connected)
+        st = ArmState(t_s=time.monotonic(), tcp_pose=np.array(tcp, dtype=np.float64),
+                      q_rad=np.array(q, dtype=np.float64), robot_mode=robot_mode, safety_mode=safety_mode,
+                      runtime_state=runtime_state, controller_time_s=stamp, connected=connected)
+        self._last_safety = st if (st.protective_stop or st.emergency_stop) else None
+        return st
 
     # -- commanding ---------------------------------------------------------------------------
     def _check_control(self) -> None:
         if not self.control_enabled:
             raise RobotError("this arm was connected read-only (dry run): nothing may be commanded")
+        # The arm last said it is in a protective or emergency stop: no motion command goes out
+        # until a fresh state says otherwise. ur_rtde's control interface reads the program's
+        # state on a connection of its own, which can be a few cycles behind the state read here
+        # (a loaded machine: servoL accepted after the stop had been read).
+        if self._last_safety is not None:
+            raise RobotError(self._last_safety.problem())
 
     def _refused(self, command: str) -> RobotError:
         """Why a command was refused, as specific as the robot's state allows (the state stream
