@@ -432,7 +432,10 @@ def test_dry_run_labels_itself_logs_closed_loop_poses_and_plots_them(vurc, rig, 
     tx = np.array([float(r["commanded_tilt_x_rad"]) for r in ticks])
     t -= t[0]
     assert tx[t < 1.0].min() < -math.radians(1.0)
-    assert np.abs(tx[t > 2.5]).max() < math.radians(1.0)
+    # after 2.5 s within 1.5 deg of level, half the 3 deg envelope: measured 0.73-1.003 deg with the
+    # learned bias of issue 14 (a recorded ball that never answers the tilt reads as a slope
+    # for a while), 0.34-0.36 deg without it; an open loop would sit at the 3 deg edge
+    assert np.abs(tx[t > 2.5]).max() < math.radians(1.5)
 
 
 # -- 5. rehearsal ---------------------------------------------------------------------------
