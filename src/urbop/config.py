@@ -401,7 +401,7 @@ def load_config(path: str | Path | None = None,
 # Keys added after records were first written, with the value that does what urbop did before
 # the key existed: a record (or any configuration file) that does not name one was made without
 # it, and replays as it ran (issue 14's third round turned the learned gain and the latency
-# bank on by default). The bias prior was 0.5 b sin(2 deg) of a thin shell before it was a key.
+# bank on by default). The bias prior was 0.5 b x 2 deg (in rad) of a thin shell before it was a key.
 KEYS_ADDED_LATER: dict[str, Any] = {
     "control.kf_gain": False,
     "control.kf_latency_bank_s": [],

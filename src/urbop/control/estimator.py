@@ -228,6 +228,10 @@ class BallEstimator:
             return 0.5 * (float(self.x[0, self._ik]) + float(self.x[1, self._ik]))
         return 0.5 * (self._gain[0][0] + self._gain[1][0])
 
+    def _bias_of(self, x: np.ndarray) -> XY:
+        ib = self._ib
+        return (float(x[0, ib]), float(x[1, ib])) if ib is not None else (0.0, 0.0)
+
     def _axis_friction(self, x: np.ndarray) -> tuple[float, float]:
         if self._if is None:
             c = self.cfg.rolling_decel_mps2
@@ -248,8 +252,7 @@ class BallEstimator:
         kc = self.cfg.centrifugal_k
         b = self.cfg.b_mps2_per_rad
         px, vx, py, vy = float(x[0, 0]), float(x[0, 1]), float(x[1, 0]), float(x[1, 1])
-        ib = self._ib
-        bx, by = (float(x[0, ib]), float(x[1, ib])) if ib is not None else (0.0, 0.0)
+        bx, by = self._bias_of(x)
         kx, ky = (float(x[0, self._ik]), float(x[1, self._ik])) if self._ik is not None else (1.0, 1.0)
         pieces = max(1, math.ceil((t1 - t0) / 0.01)) if (c > 0 or kc > 0) else 1
         step = (t1 - t0) / pieces
@@ -407,20 +410,16 @@ class BallEstimator:
     def state(self) -> BallState:
         if self.t_s is None:
             raise RuntimeError("the estimator has no state yet")
-        ib = self._ib
-        bias = (float(self.x[0, ib]), float(self.x[1, ib])) if ib is not None else (0.0, 0.0)
         return BallState(self.t_s, (float(self.x[0, 0]), float(self.x[1, 0])),
-                         (float(self.x[0, 1]), float(self.x[1, 1])), bias)
+                         (float(self.x[0, 1]), float(self.x[1, 1])), self._bias_of(self.x))
 
     def predict(self, t_s: float, tilt: TiltTimeline) -> BallState:
         """The state at ``t_s`` (>= the filter's time) through the tilt timeline."""
         if self.t_s is None:
             raise RuntimeError("the estimator has no state yet")
         x = self._propagate_mean(self.x, self.t_s, max(t_s, self.t_s), tilt)
-        ib = self._ib
-        bias = (float(x[0, ib]), float(x[1, ib])) if ib is not None else (0.0, 0.0)
         return BallState(max(t_s, self.t_s), (float(x[0, 0]), float(x[1, 0])),
-                         (float(x[0, 1]), float(x[1, 1])), bias)
+                         (float(x[0, 1]), float(x[1, 1])), self._bias_of(x))
 
     def position_sigma_m(self) -> XY:
         return (math.sqrt(max(0.0, self.P[0, 0, 0])), math.sqrt(max(0.0, self.P[1, 0, 0])))

@@ -507,6 +507,14 @@ class StateFeedbackController:
             out.append(math.asin(max(-1.0, min(1.0, need / b))))
         return (out[0], out[1])
 
+    def _decel_shares(self, vel: XY) -> XY:
+        """Each axis's share of the rolling resistance the plan models, by the direction of travel."""
+        c = self.estimator.friction_decel() if self.friction_compensation else 0.0
+        speed = math.hypot(*vel)
+        if speed > 1e-9:
+            return (c * abs(vel[0]) / speed, c * abs(vel[1]) / speed)
+        return (c / math.sqrt(2.0), c / math.sqrt(2.0))
+
     def _lqr_command(self, pickup: float, t_eff: float, u_from: XY) -> XY:
         st = self.estimator.predict(pickup, self.timeline)
         ref = self.setpoint.at(self._rel(pickup))
@@ -515,11 +523,7 @@ class StateFeedbackController:
         ff_prev = next((f for when, f in reversed(self._ff_by_pickup) if when < pickup - 1e-9), ff)
         past = self._past_targets(pickup, model.n_past, u_from)
         tilt_now = self.timeline.at(pickup)
-        # Each axis's share of the rolling resistance, by the direction of travel.
-        speed = math.hypot(*st.vel_mps)
-        c = self.estimator.friction_decel() if self.friction_compensation else 0.0
-        decel = ((c * abs(st.vel_mps[0]) / speed, c * abs(st.vel_mps[1]) / speed) if speed > 1e-9
-                 else (c / math.sqrt(2.0), c / math.sqrt(2.0)))
+        decel = self._decel_shares(st.vel_mps)
         # The design's plant is b tilt; with a learned scale k of b it is designed for the tilt
         # times k, and the move asked of the arm is the design's divided by k.
         kap = self.estimator.gain_scale()
@@ -559,10 +563,7 @@ class StateFeedbackController:
         st = self.estimator.predict(t_eff, self.timeline)
         ref = self.setpoint.at(self._rel(t_eff))
         ff = self._ff_tilt(t_eff + T / 2.0, st.bias_mps2, st.vel_mps)
-        speed = math.hypot(*st.vel_mps)
-        c = self.estimator.friction_decel() if self.friction_compensation else 0.0
-        decel = ((c * abs(st.vel_mps[0]) / speed, c * abs(st.vel_mps[1]) / speed) if speed > 1e-9
-                 else (c / math.sqrt(2.0), c / math.sqrt(2.0)))
+        decel = self._decel_shares(st.vel_mps)
         kap = self.estimator.gain_scale()      # as in _lqr_command
         cmd = []
         for a in (0, 1):
