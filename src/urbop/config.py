@@ -290,6 +290,8 @@ def _describe(tp: Any, meta: Mapping[str, Any]) -> str:
         inner = typing.get_args(tp)[0]
         kind = "numbers" if inner is float else "integers"
         count = meta["length"] if meta["length"] is not None else "0 or 6"
+        if isinstance(count, tuple):
+            count = f"{min(count)} to {max(count)}"
         base = f"a list of {count} {kind}"
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and hi is not None:
