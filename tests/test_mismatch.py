@@ -125,8 +125,8 @@ def test_a_ball_at_rest_is_not_flung_by_the_first_frames_noise():
 
 def test_lqr_holds_the_5mm_band_with_an_unknown_camera_latency_of_100ms():
     """The model believes one frame (33 ms); the twin's camera delivers 100 ms after capture."""
-    # 8 s: with the latency bank the ball is within 1 cm in 1.4-2.0 s, but one phase of the four
-    # leaves the 5 mm band once more at 4.9 s (a 5 s run ends outside it) and is back at 5.0 s
+    # 8 s: with the latency bank the ball is within 1 cm in 1.37-2.00 s, but one phase of the four
+    # is outside the 5 mm band at the end of a 5 s run (inside it for good from 5.0 s)
     runs = [simulate(load_config(overrides={**ROBUST_BASE, "mismatch.camera_latency_s": 0.1, "sim.seed": k + 1,
                                             "sim.duration_s": 8.0}),
                      actuator_phase_s=k * (1 / 3) / 4) for k in range(4)]
@@ -146,7 +146,7 @@ def test_the_latency_bank_finds_an_unknown_camera_latency_and_settles_sooner():
     chosen = [r.controller["estimator"]["learned"]["camera_latency_extra_s"] for r in banked]
     assert chosen == [0.067] * 4, chosen
     t1 = [r.metrics.settling_time_1cm_s for r in banked]
-    assert all(t is not None and t <= 2.0 for t in t1), t1               # measured 1.40-2.00 s
+    assert all(t is not None and t <= 2.0 for t in t1), t1               # measured 1.37-2.00 s
     alone = [r.metrics.settling_time_1cm_s for r in runs({"control.kf_latency_bank_s": []})]
     assert all(a is None or a > b for a, b in zip(alone, t1)), (alone, t1)
     # On the nominal world (the latency it believes is the true one) the bank keeps that filter.
