@@ -162,6 +162,43 @@ def test_a_video_played_as_a_camera_is_paced_at_its_own_rate_and_rebased(rig):
     src.close()
 
 
+def test_an_image_folder_played_as_a_camera_passes_over_late_frames_without_decoding_them(tmp_path):
+    # A loaded machine: every decode takes 50 ms, more than a frame period. Decoding each late
+    # frame to skip it, the playback would fall further behind with every frame and run out (a
+    # rehearsal once ended before its trial's first frame); unread, it catches up at once.
+    from urbop.vision.sources import ImageFolderSource
+
+    img = np.zeros((36, 64, 3), np.uint8)
+    for i in range(300):
+        cv2.imwrite(str(tmp_path / f"{i:04d}.png"), img)
+    t = [50.0]
+    decoded = []
+
+    def sleep(s):
+        t[0] += s
+
+    inner = ImageFolderSource(tmp_path, fps=30)
+    load = inner._load
+
+    def slow_load(f):
+        decoded.append(f.name)
+        t[0] += 0.05
+        return load(f)
+
+    inner._load = slow_load
+    src = PacedSource(inner, clock=lambda: t[0], sleep=sleep)
+    first = src.read()
+    assert first.index == 0
+    t[0] += 3.01                       # connecting the arm: the recording plays on, unread
+    f = src.read()
+    assert f is not None and f.name == "0090.png", f.name if f else None    # the frame due 3.0 s in
+    assert decoded == ["0090.png"]     # the 89 frames before it were passed over unread
+    assert f.dropped_before == 89 and src.dropped == 89
+    g = src.read()                     # the loop keeps up again: the next frame, no drop
+    assert g.name == "0091.png" and g.dropped_before == 0
+    src.close()
+
+
 class TimedCapture:
     """A camera through OpenCV's interface that delivers ``frames`` at 30 Hz in real time and
     stamps them on another clock (the epoch, ms) ``delay_s`` before they are handed over, as a

@@ -204,6 +204,7 @@ def test_a_camera_that_ends_during_a_trial_is_a_one_line_error_and_no_row(rehear
     p = _arm_sweep(short, out, "--starts", "60,10", "--duration", "20")
     assert p.returncode == 1, (p.stdout, p.stderr)
     assert p.stderr.count("\n") == 1 and "the camera ended" in p.stderr and "not counted" in p.stderr, p.stderr
+    assert "after the ball was seen at rest" in p.stderr, p.stderr
     assert "Traceback" not in p.stderr
     assert not (out / "results.csv").exists() or _rows(out / "results.csv") == []
     _check_trial_stopped_level(out / "trials" / "0000", rehearsal["cfg"])

@@ -224,6 +224,7 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
             sim_rig.start()
         # Nothing runs on the arm while the ball is placed: it is level (pre-flight checks it) and stopped.
         placed = wait_for_ball(source, detector, rig.cal, start_m, timeout_s=place_timeout_s, status=status)
+        at_rest_s = time.monotonic()
         print(f"  ball at rest at ({1000 * placed.xy_m[0]:+.1f}, {1000 * placed.xy_m[1]:+.1f}) mm after "
               f"{placed.waited_s:.1f} s; connecting and running the pre-flight")
         detector = BallDetector(rig.detector_cfg)      # a fresh track for the trial
@@ -279,8 +280,10 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
         # A camera that ends during a trial is a fault, not a result (a recording used as the
         # camera once ran out before the trial's first frame: a row of nothing but NaN).
         got = result.rows[-1]["t_s"] if result.rows else 0.0
+        setup = result.started_s - at_rest_s
         return TrialOutcome("error", f"the camera ended {got:.1f} s into the trial (of {cfg.sim.duration_s:g} s; "
-                                     f"{result.frames} frames): the trial is not counted", summary=summary)
+                                     f"{result.frames} frames; it began {setup:.1f} s after the ball was seen at "
+                                     f"rest): the trial is not counted", summary=summary)
     if result.reason in ("interrupted", "terminated", "error"):
         return outcome
     # The trial's trace from its start: the twin's true ball with --sim, the tracked ball on the arm.

@@ -313,6 +313,16 @@ class ImageFolderSource(_Base):
         self._index += 1
         return Frame(i, i / self._rate, img, None, self._files[i].name)
 
+    def next_time(self) -> float | None:
+        """The time of the frame the next read() returns, without reading it (None at the end)."""
+        return self._index / self._rate if self._index < len(self._files) else None
+
+    def skip(self) -> None:
+        """Pass over the next frame without decoding it."""
+        if self._index < len(self._files):
+            self._index += 1
+            self._first = None
+
 
 # -- live camera ----------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -501,7 +511,10 @@ class PacedSource(_Base):
     then handed over at its own presentation time, as a camera delivers every frame, a still
     scene included. When the loop falls behind, frames whose time has passed by more than a
     frame period are skipped, as a camera drops them, and counted in the next frame's
-    ``dropped_before``."""
+    ``dropped_before``. A source that can tell a frame's time before decoding it (an image
+    folder: ``next_time()`` and ``skip()``) has its late frames passed over unread: decoding
+    each one could take longer than a frame period on a loaded machine, and the playback
+    would then never catch up."""
 
     def __init__(self, inner: FrameSource, clock: Any = time.monotonic, sleep: Any = time.sleep) -> None:
         self.inner = inner
@@ -519,7 +532,16 @@ class PacedSource(_Base):
 
     def read(self) -> Frame | None:
         dropped = 0
+        peek = getattr(self.inner, "next_time", None)
         while True:
+            if self._start is not None and peek is not None:
+                t = peek()
+                if t is None:
+                    return None
+                if self._clock() - (self._start + (t - self._media0)) > self._period:
+                    self.inner.skip()     # late: dropped unread
+                    dropped += 1
+                    continue
             f = self.inner.read()
             if f is None:
                 return None
@@ -527,7 +549,7 @@ class PacedSource(_Base):
             if self._start is None:
                 self._start, self._media0 = now, f.t_s
             due = self._start + (f.t_s - self._media0)
-            if now - due > self._period:
+            if peek is None and now - due > self._period:
                 dropped += 1          # the loop is late: a camera would have dropped this frame
                 continue
             if due > now:
