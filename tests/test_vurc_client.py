@@ -218,7 +218,10 @@ def test_movel_5cm_is_reported_reached_within_10_percent_of_the_ideal_profile(vu
     assert time.monotonic() - t0 >= 0.9 * ideal
     # the controller itself (the receive interface's stream may be a package behind)
     assert vurc.faults.state()["actual_TCP_pose"][:3] == pytest.approx(start[:3], abs=1e-5)
-    assert r.getTargetTCPPose()[:3] == pytest.approx(start[:3], abs=1e-9)
+    # ... and the stream, once its next package is in (at load 7.9 the one read straight after
+    # moveL returned was the cycle before the end: 37 nm short): the target ends exactly there
+    wait_for(lambda: math.dist(r.getTargetTCPPose()[:3], start[:3]) < 1e-9, timeout=0.5,
+             what="the streamed target pose back at the start")
 
 
 def test_movel_speed_is_the_commanded_tool_speed(vurc, ready):
