@@ -163,6 +163,31 @@ def test_bias_state_finds_a_level_error():
     assert bias == pytest.approx(expected, rel=0.2)
 
 
+def test_the_bias_is_kept_within_its_limit_when_the_ball_does_not_answer_the_tilt():
+    # A ball held still while the plate tilts 4 deg: to the filter, a slope that cancels the
+    # tilt. Unbounded, it takes that slope (b sin 4 deg); with the limit, no more than 2 deg's.
+    tl = TiltTimeline()
+    tl.append(0.0, (math.radians(4.0), math.radians(-4.0)))
+    lim = B * math.sin(math.radians(2.0))
+    bounded = BallEstimator(est_cfg(estimate_bias=True, bias_sigma_mps2=0.0, bias_init_sigma_mps2=0.3,
+                                    bias_limit_mps2=lim))
+    free = BallEstimator(est_cfg(estimate_bias=True, bias_sigma_mps2=0.0, bias_init_sigma_mps2=0.3))
+    most = 0.0
+    for i in range(90):
+        assert free.update(i / 30.0, (0.03, -0.02), tl) in ("start", "accepted")
+        bounded.update(i / 30.0, (0.03, -0.02), tl)      # (it may call the held ball an outlier)
+        most = max(most, *map(abs, bounded.state().bias_mps2))
+    ff = free.state().bias_mps2
+    assert ff[0] < -1.5 * lim and ff[1] > 1.5 * lim        # the slope the held ball suggests
+    assert most == pytest.approx(lim)                        # reached, and never more
+    # The level error it is for is still learned in full (0.5 deg, well inside the limit).
+    err = (math.radians(0.5), math.radians(-0.3))
+    truth = scripted_run(SCRIPT, seconds=4.0, level_error_rad=err)
+    est = BallEstimator(est_cfg(estimate_bias=True, bias_sigma_mps2=0.005, bias_limit_mps2=lim))
+    _fold(est, truth, timeline_from(truth))
+    assert est.state().bias_mps2 == pytest.approx((B * math.sin(err[0]), B * math.sin(err[1])), rel=0.2)
+
+
 def _fold(est, truth, tl, every=33, noise_m=0.0, seed=1):
     rng = np.random.default_rng(seed)
     for row in truth[::every]:

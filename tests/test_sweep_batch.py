@@ -110,7 +110,10 @@ def test_batch_twin_under_every_mismatch_key_matches_the_per_trial_simulator(con
     specs = [TrialSpec.from_config(cfg, (0.07, -0.03), 3, 0.1), TrialSpec.from_config(cfg, (-0.08, 0.045), 4, 0.2)]
     got = _compare(cfg, specs)
     nominal = run_batch([TrialSpec.from_config(load_config(None, over), (0.07, -0.03), 3, 0.1)])[0]
-    assert np.abs(nominal.x_m[-20:] - got[0].x_m[-20:]).max() > 1e-3      # and the mismatch did change the run
+    # ... and the mismatch did change the run (over the whole run: with the arm's latency learned
+    # the two end within 0.5 mm of each other)
+    n = min(len(nominal.x_m), len(got[0].x_m))           # (a slower camera processes fewer frames)
+    assert np.abs(nominal.x_m[:n] - got[0].x_m[:n]).max() > 1e-3
 
 
 def test_a_mismatch_key_the_batch_twin_does_not_model_is_refused_in_one_line(monkeypatch):

@@ -126,6 +126,7 @@ class ControlConfig:
     kf_bias: bool = _f(True)
     kf_bias_sigma_mps2: float = _f(0.0, lo=0.0, hi=10.0)
     kf_bias_init_sigma_mps2: float = _f(0.03, lo=0.0, hi=10.0)     # the bias's uncertainty when a track starts
+    kf_bias_limit_deg: float = _f(2.0, lo=0.0, hi=90.0, lo_open=True)  # the bias is kept within the slope of this tilt
     kf_friction: bool = _f(False)                                   # learn the rolling resistance (from model_rolling_resistance)
     kf_friction_init_sigma: float = _f(0.002, lo=0.0, hi=1.0)       # its uncertainty at the start, as a fraction of g
     kf_friction_sigma: float = _f(0.0, lo=0.0, hi=1.0)              # how fast it may wander (fraction of g per sqrt(s))
@@ -133,6 +134,8 @@ class ControlConfig:
     kf_gain: bool = _f(True)                                        # learn a scale of the ball's response to tilt
     kf_gain_init_sigma: float = _f(0.05, lo=0.0, hi=1.0)            # its uncertainty at the start (fraction)
     kf_latency_bank_s: tuple[float, ...] = _f((0.033, 0.067, 0.1), lo=0.0, hi=1.0, length=(0, 1, 2, 3, 4))                 # place/lqr/mpc: filters assuming this much more camera latency too
+    learn_arm_latency: bool = _f(True)                              # place/lqr, move mode: learn the arm's latency from its readbacks
+    learn_arm_latency_max_s: float = _f(0.25, lo=0.0, hi=1.0, lo_open=True)   # ... up to this
     model_rolling_resistance: float = _f(0.002, lo=0.0, hi=0.2)
     friction_compensation: bool = _f(True)
     rest_band_m: float = _f(0.001, lo=0.0, hi=0.05)        # place/lqr: a ball at rest this close is left alone
@@ -409,6 +412,8 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "control.kf_latency_bank_s": [],
     "control.kf_friction": False,
     "control.kf_bias_init_sigma_mps2": 0.5 * 0.6 * 9.81 * math.radians(2.0),
+    "control.learn_arm_latency": False,
+    "control.kf_bias_limit_deg": 90.0,       # unbounded before: b sin(90 deg) = b is out of reach
 }
 
 

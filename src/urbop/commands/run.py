@@ -91,6 +91,13 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError("--sim-host is the virtual controller's address with --sim; with --robot-ip it "
                           "would be ignored (drop it)")
     _check_mismatch(cfg, args.sim)
+    if getattr(args, "dry_run", False) and cfg.control.learn_arm_latency:
+        # Nothing moves in a dry run: the arm is reported at each target as it is taken, which
+        # would teach the controller an arm latency of 0. (Set here, so the record and the
+        # summary say what ran; the dry run's banner says so.)
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, learn_arm_latency=False))
     if cfg.control.controller == "mpc":
         # It plans the live path's servo arm (the twin has it since issue 14) and settles in the
         # twin at 125 Hz, but the live runs so far (a loaded machine, frames dropped) are too few
@@ -167,7 +174,8 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> in
     detector = BallDetector(DetectorConfig(hsv.hsv, hsv.radius_px))
     if args.dry_run:
         print("urbop run: DRY RUN: read-only connection, no program is uploaded, nothing is sent to the arm; "
-              "the poses a closed-loop run would send are computed, logged (ticks.csv) and plotted (dry_run.png)")
+              "the poses a closed-loop run would send are computed, logged (ticks.csv) and plotted (dry_run.png); "
+              "the arm's latency is not learned ([control] learn_arm_latency: nothing moves)")
     source = _open_camera(args.camera if args.camera is not None else "0", cfg)
     dry = _DryRunLog() if args.dry_run else None
     try:
@@ -301,7 +309,8 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
           f"at {cfg.camera.fps:g} Hz; ball released at ({cfg.sim.start_mm[0]:g}, {cfg.sim.start_mm[1]:g}) mm")
     if args.dry_run:
         print("urbop run: DRY RUN: read-only connection, no program is uploaded, nothing is sent to the arm; "
-              "the poses a closed-loop run would send are computed, logged (ticks.csv) and plotted (dry_run.png)")
+              "the poses a closed-loop run would send are computed, logged (ticks.csv) and plotted (dry_run.png); "
+              "the arm's latency is not learned ([control] learn_arm_latency: nothing moves)")
     dry = _DryRunLog() if args.dry_run else None
     with VurcProcess(host=host, rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as vurc:
         arm = _make_arm(vurc.host, cfg, args, out)

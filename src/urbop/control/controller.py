@@ -94,6 +94,7 @@ def estimator_config(cfg: Config) -> "EstimatorConfig":
         reacquire_frames=c.kf_reacquire_frames, lost_timeout_s=c.lost_timeout_s,
         estimate_bias=c.kf_bias, bias_sigma_mps2=c.kf_bias_sigma_mps2,
         bias_init_sigma_mps2=c.kf_bias_init_sigma_mps2,
+        bias_limit_mps2=cfg.ball.k * 9.81 * math.sin(math.radians(c.kf_bias_limit_deg)),
         estimate_friction=c.kf_friction, friction_init_sigma_mps2=c.kf_friction_init_sigma * 9.81,
         friction_sigma_mps2=c.kf_friction_sigma * 9.81, friction_gate_speed_mps=c.kf_friction_gate_speed_mps,
         estimate_gain=c.kf_gain, gain_init_sigma=c.kf_gain_init_sigma,
@@ -148,4 +149,5 @@ def make_controller(cfg: Config) -> BallController:
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
         stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,
         stuck_speed_mps=c.stuck_speed_mps, stuck_band_m=c.stuck_band_m,
-        latency_bank_s=c.kf_latency_bank_s, pickup_period_s=pickup_period_s)
+        latency_bank_s=c.kf_latency_bank_s, pickup_period_s=pickup_period_s,
+        learn_arm_latency=c.learn_arm_latency, arm_latency_max_s=c.learn_arm_latency_max_s)

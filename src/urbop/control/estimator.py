@@ -45,6 +45,7 @@ class EstimatorConfig:
     estimate_bias: bool = False
     bias_sigma_mps2: float = 0.005     # bias random walk, per sqrt(s)
     bias_init_sigma_mps2: float = 0.1  # bias uncertainty when a track starts
+    bias_limit_mps2: float = math.inf  # the bias is kept within +-this (a level error is small)
     rolling_decel_mps2: float = 0.0    # modelled rolling resistance (deceleration, m/s^2)
     rolling_speed_mps: float = 0.005   # the smooth friction of feed-forward and plan fades out below this
     centrifugal_k: float = 0.0         # k of ``k x w^2`` (the plate turning at w); 0: not modelled
@@ -399,6 +400,12 @@ class BallEstimator:
                 # Never less than none: a negative rolling resistance would push the ball on.
                 self.x[axis, self._if] = max(0.0, self.x[axis, self._if])
                 self._fric[axis] = (float(self.x[axis, self._if]), float(self.P[axis, self._if, self._if]))
+            if self._ib is not None:
+                # A plate is not tilted by more than a few degrees by mistake: a ball that does
+                # not answer the tilt (held, stuck on a scratch) must not read as an ever
+                # steeper slope for the controller to cancel.
+                lim = self.cfg.bias_limit_mps2
+                self.x[axis, self._ib] = min(lim, max(-lim, self.x[axis, self._ib]))
             if self._ik is not None:
                 lo, hi = self.cfg.gain_limits
                 self.x[axis, self._ik] = min(hi, max(lo, self.x[axis, self._ik]))

@@ -34,6 +34,7 @@ import control
 import numpy as np
 
 from urbop.control.actuation import ActuatorTiming, command_knots, committed_knots
+from urbop.control.armlag import ArmLatencyLearner
 from urbop.control.controller import ControlOutput, Measurement, finite_measurement
 from urbop.control.estimator import BallEstimator, EstimatorConfig, TiltTimeline
 from urbop.control.model import DiscreteAxisModel, axis_ss, move_model, servo_model
@@ -293,7 +294,8 @@ class StateFeedbackController:
                  stuck_integral_rad_per_m_s: float = 0.0, stuck_integral_limit_rad: float = 0.0,
                  stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015,
                  latency_bank_s: Sequence[float] = (),
-                 pickup_period_s: float | None = None) -> None:
+                 pickup_period_s: float | None = None, learn_arm_latency: bool = False,
+                 arm_latency_max_s: float = 0.25) -> None:
         if kind not in ("place", "lqr", "mpc"):
             raise ValueError(f"kind must be 'place', 'lqr' or 'mpc', got {kind!r}")
         if kind == "mpc" and timing.mode != "servo":
@@ -302,16 +304,21 @@ class StateFeedbackController:
         self.name = kind
         self.b = b
         self.timing = timing
+        self._timing0 = timing
         self.est_cfg = est
         self.max_tilt = timing.max_tilt_rad
         self.setpoint: Setpoint = setpoint or FixedPoint()
-        if kind == "place":
-            self.poles = tuple(float(p) for p in place_poles)
-            self.K = place_gains(b, self.poles)
-            self.lead_s = timing.move_time_s / 2.0 if timing.mode == "move" else timing.lookahead_s
-            self._g = unit_move_response(b, timing, self.lead_s)
-            self.design: LqrDesign | None = None
-            self.constrained: ConstrainedLqr | None = None
+        self._place_poles = place_poles
+        self._lqr_weights = lqr_weights
+        self._lqr_horizon_s = lqr_horizon_s
+        self._designs: dict[float, tuple] = {}
+        # A move-mode arm's latency, learned from its readbacks (lqr, place; see control/armlag.py).
+        self.arm_learner: ArmLatencyLearner | None = None
+        if learn_arm_latency and timing.mode == "move" and kind in ("lqr", "place"):
+            self.arm_learner = ArmLatencyLearner(timing.latency_s, timing.move_time_s, timing.max_rate_rad_s,
+                                                 arm_latency_max_s)
+        if kind in ("place", "lqr"):
+            self._use_design(timing)
         elif kind == "mpc":
             # The plan's decision is the tilt at the end of each period, reached by a ramp from
             # where it is (a move of one period, no delay: the state is predicted to the
@@ -327,12 +334,6 @@ class StateFeedbackController:
             self.lead_s = 0.0
             n_moves = max(1, math.ceil(lqr_horizon_s / T - 1e-9)) if lqr_horizon_s > 0 else 1
             self.constrained = ConstrainedLqr.build(self.design, n_moves, ramp)
-        else:
-            self.design = lqr_design(arm_model(b, timing), *lqr_weights)
-            self.K = self.design.K
-            self.lead_s = 0.0
-            n_moves = math.ceil(lqr_horizon_s / timing.period_s - 1e-9) if lqr_horizon_s > 0 else 0
-            self.constrained = ConstrainedLqr.build(self.design, n_moves, timing) if n_moves else None
         self.friction_compensation = friction_compensation
         self.rest_band_m = rest_band_m
         self.rest_speed_mps = rest_speed_mps
@@ -351,7 +352,41 @@ class StateFeedbackController:
         self.timeline = TiltTimeline()
         self.reset()
 
+    def _use_design(self, timing: ActuatorTiming) -> None:
+        """The place or lqr design for ``timing`` (its arm latency), built once per latency."""
+        key = round(timing.latency_s, 4)
+        if key not in self._designs:
+            b = self.b
+            if self.name == "place":
+                poles = tuple(float(p) for p in self._place_poles)
+                lead = timing.move_time_s / 2.0 if timing.mode == "move" else timing.lookahead_s
+                self._designs[key] = (poles, place_gains(b, poles), lead, unit_move_response(b, timing, lead), None, None)
+            else:
+                design = lqr_design(arm_model(b, timing), *self._lqr_weights)
+                h = self._lqr_horizon_s
+                n_moves = math.ceil(h / timing.period_s - 1e-9) if h > 0 else 0
+                constrained = ConstrainedLqr.build(design, n_moves, timing) if n_moves else None
+                self._designs[key] = (None, design.K, 0.0, None, design, constrained)
+        poles, K, lead, g, design, constrained = self._designs[key]
+        if poles is not None:
+            self.poles = poles
+            self._g = g
+        self.K, self.lead_s = K, lead
+        self.design: LqrDesign | None = design
+        self.constrained: ConstrainedLqr | None = constrained
+        self.timing = timing
+
+    def _learn_arm_latency(self, now: float, applied: XY, target, taken) -> None:
+        new = self.arm_learner.observe(now, applied, target, taken)
+        if new is not None:
+            self._use_design(dataclasses.replace(self._timing0, latency_s=new))
+
     def reset(self) -> None:
+        if self.arm_learner is not None:
+            # A run starts from the configured latency (each run's result its own).
+            self.arm_learner = ArmLatencyLearner(self._timing0.latency_s, self._timing0.move_time_s,
+                                                 self._timing0.max_rate_rad_s, float(self.arm_learner.grid[-1]))
+            self._use_design(self._timing0)
         for _, e in self._bank:
             e.reset()
         self._chosen = 0
@@ -385,6 +420,8 @@ class StateFeedbackController:
         if target is not None and taken is not None and (not self._targets or taken > self._targets[-1][0] + 1e-9):
             self._targets.append((taken, (float(target[0]), float(target[1]))))
             del self._targets[:-4]
+        if self.arm_learner is not None:
+            self._learn_arm_latency(now, applied, target, taken)
         # The tilt timeline: what the arm did up to now (the previous plan, ending at the
         # readback), then what it is committed to until the next pick-up takes effect.
         self.timeline.set_from(now, applied)
@@ -644,6 +681,9 @@ class StateFeedbackController:
                                       "latency_bank_s": [x for x, _ in self._bank],
                                       "gain_scale": self.estimator.gain_scale() if e.estimate_gain else None,
                                       "rolling_decel_mps2": self.estimator.friction_decel() if e.estimate_friction else None,
+                                      "arm_latency_s": self.timing.latency_s if self.arm_learner is not None else None,
+                                      "arm_latency_fits": (self.arm_learner.fits, self.arm_learner.changes)
+                                      if self.arm_learner is not None else None,
                                       "bias_mps2": (list(self.estimator.state().bias_mps2)
                                                     if e.estimate_bias and self.estimator.t_s is not None else None)}}
         d["setpoint"] = self.setpoint.describe()
