@@ -60,4 +60,103 @@ def test_bad_latency_file_is_one_line(cli, tmp_path):
     p = cli("sim", "--no-render", "--duration", "0.5", "--latency", str(bad), "--out", str(tmp_path / "o"))
     assert p.returncode != 0 and "camera_latency_s" in p.stderr and "Traceback" not in p.stderr
     p = cli("calibrate", "latency", "--out", str(tmp_path / "x.toml"))
-    assert p.returncode != 0 and "only --sim" in p.stderr
+    assert p.returncode != 0 and "needs --robot-ip IP (on the rig) or --sim" in p.stderr
+
+
+# -- the rig's procedure: the live path, rehearsed through the virtual controller ------------
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from conftest import SRC
+
+
+@pytest.mark.realtime
+def test_the_rigs_procedure_through_the_virtual_controller_recovers_the_cameras_latency(cli, tmp_path):
+    # The live path: ur_rtde against urbop's virtual controller on loopback, the twin's ball
+    # following the arm's reported pose, its camera handing each frame over 110 ms late. What
+    # the loop sees as the detection's age (capture to detection, with rendering) is the truth.
+    conf = tmp_path / "twin.toml"
+    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
+                    "[mismatch]\ncamera_latency_s = 0.11\n")
+    out = tmp_path / "latency.toml"
+    p = cli("calibrate", "latency", "--sim", "--vurc", "--config", str(conf), "--trials", "4", "--out", str(out),
+            timeout=240)
+    assert p.returncode == 0, (p.stdout, p.stderr)
+    assert "the plate was levelled and the arm stopped" in p.stdout, p.stdout
+    age = float(re.search(r"the detection in the loop ([0-9.]+) ms after it", p.stdout).group(1)) / 1000.0
+    cam, arm = read_latency_file(out)
+    assert 0.11 <= age < 0.14, p.stdout                      # 110 ms + rendering and detection
+    assert cam == pytest.approx(age, abs=0.010), p.stdout    # the issue's +-10 ms
+    # The virtual controller's moveL (a trapezoid, taken by its program a cycle or two late):
+    # measured 29-32 ms, as the in-loop learner's 35 ms (docs/control.md).
+    assert 0.015 < arm < 0.05, p.stdout
+    assert "on the virtual controller" in out.read_text()
+
+
+@pytest.mark.realtime
+def test_a_ball_that_rolls_off_stops_the_calibration_level_and_writes_nothing(cli, tmp_path):
+    conf = tmp_path / "tilted.toml"
+    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
+                    "[mismatch]\nplate_level_error_deg = [3.0, 0.0]\n")
+    out = tmp_path / "latency.toml"
+    p = cli("calibrate", "latency", "--sim", "--vurc", "--config", str(conf), "--out", str(out), timeout=240)
+    assert p.returncode == 2, (p.stdout, p.stderr)                 # (a calibration error, as with --sim)
+    assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
+    assert "nothing written" in p.stderr and "levelled and the arm stopped" in p.stderr, p.stderr
+    assert not out.exists()
+
+
+@pytest.mark.realtime
+def test_ctrl_c_during_the_calibration_levels_stops_and_writes_nothing(tmp_path):
+    conf = tmp_path / "small.toml"
+    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n")
+    out = tmp_path / "latency.toml"
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    proc = subprocess.Popen([sys.executable, "-m", "urbop", "calibrate", "latency", "--sim", "--vurc", "--config",
+                             str(conf), "--trials", "8", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()          # printed once connected is near; the steps follow
+        assert "trials of 3 deg steps" in line, line
+        time.sleep(5.0)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, (stdout, stderr)
+    assert "interrupted" in stderr and "levelled and the arm stopped" in stderr and "nothing written" in stderr, stderr
+    assert "Traceback" not in stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--sim", "--robot-ip", "127.0.0.9"], "choose one"),
+    (["--vurc"], "--vurc is for --sim"),
+    (["--robot-ip", "127.0.0.9"], "needs --calibration FILE and --hsv FILE"),
+    (["--robot-ip", "robot 1", "--calibration", "c.toml", "--hsv", "h.toml"], "not an IP address"),
+    (["--sim", "--vurc", "--seed", "3"], "--seed is for --sim"),
+    (["--sim", "--camera", "0"], "for --robot-ip"),
+    (["--sim", "--vurc", "--camera", "0"], "--camera is for --robot-ip"),
+])
+def test_calibrate_latency_refuses_flags_without_meaning_in_one_line(cli, tmp_path, args, match):
+    p = cli("calibrate", "latency", "--out", str(tmp_path / "l.toml"), *args)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert p.stderr.count("\n") == 1 and match in p.stderr, p.stderr
+    assert not (tmp_path / "l.toml").exists()
+
+
+def test_a_calibration_on_the_robot_refuses_a_mismatch_section(cli, tmp_path):
+    conf = tmp_path / "m.toml"
+    conf.write_text("[mismatch]\ncamera_latency_s = 0.1\n")
+    p = cli("calibrate", "latency", "--robot-ip", "127.0.0.9", "--calibration", "c.toml", "--hsv", "h.toml",
+            "--config", str(conf), "--out", str(tmp_path / "l.toml"))
+    assert p.returncode == 2 and "a calibration on a robot cannot apply it" in p.stderr, p.stderr
+    conf.write_text("[mismatch]\narm_latency_s = 0.1\n")
+    p = cli("calibrate", "latency", "--sim", "--vurc", "--config", str(conf), "--out", str(tmp_path / "l.toml"))
+    assert p.returncode == 2 and "the virtual controller's arm is its own" in p.stderr, p.stderr

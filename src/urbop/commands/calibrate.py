@@ -100,9 +100,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                                       "the arm's reported tilt and the ball's detections, the arm's latency "
                                       "(target pick-up to plate moving) and the camera's (capture to "
                                       "detection); write them as a TOML file that 'urbop sim/run --latency "
-                                      "FILE' puts into the controller's model. --sim: against the twin "
-                                      "(its [mismatch] latencies are the truth to recover).")
+                                      "FILE' puts into the controller's model. --robot-ip: on the rig (the "
+                                      "ball at rest near the plate's centre; the live path: envelope, "
+                                      "levelling and stop on every exit). --sim: against the twin (its "
+                                      "[mismatch] latencies are the truth to recover); --sim --vurc: the rig's "
+                                      "procedure rehearsed through the virtual controller and the twin's camera.")
     la.add_argument("--sim", action="store_true", help="run the experiment on the simulated twin")
+    la.add_argument("--robot-ip", metavar="IP", help="run it on the arm at this address (with --camera, "
+                    "--calibration, --hsv)")
+    la.add_argument("--vurc", action="store_true", help="with --sim: the rig's procedure through urbop's "
+                    "virtual UR controller (ur_rtde over loopback) and the twin's camera")
+    la.add_argument("--camera", metavar="SPEC", help="--robot-ip: camera index or /dev/videoN (default 0)")
+    la.add_argument("--calibration", metavar="FILE", type=Path, help="--robot-ip: the plate calibration")
+    la.add_argument("--hsv", metavar="FILE", type=Path, help="--robot-ip: the ball's HSV calibration")
     la.add_argument("--config", metavar="FILE", type=Path, help="TOML file overriding the defaults")
     la.add_argument("--out", metavar="FILE", type=Path, default=Path("calibration/latency.toml"),
                     help="latency file to write (default calibration/latency.toml)")
@@ -286,19 +296,30 @@ def run_plate(args: argparse.Namespace) -> int:
 
 # -- latency --------------------------------------------------------------------------------
 def run_latency(args: argparse.Namespace) -> int:
-    import statistics
-
-    import numpy as np
-
     from urbop.config import load_config
-    from urbop.control.latency import estimate_arm_latency, estimate_camera_latency, latency_toml
     from urbop.errors import ConfigError
-    from urbop.runio import write_text_atomic
 
     cfg = load_config(args.config)
-    if not args.sim:
-        raise ConfigError("urbop calibrate latency on a rig is not implemented yet; only --sim (the twin) "
-                          "runs the experiment (docs/control.md says how the rig run will go)")
+    if args.sim and args.robot_ip:
+        raise ConfigError("--sim and --robot-ip: choose one (the twin, or the arm at that address)")
+    if args.vurc and not args.sim:
+        raise ConfigError("--vurc is for --sim (the virtual controller stands in for the arm); with --robot-ip "
+                          "the arm is real")
+    if not args.sim and not args.robot_ip:
+        raise ConfigError("urbop calibrate latency needs --robot-ip IP (on the rig) or --sim (the twin; "
+                          "--sim --vurc rehearses the rig's procedure)")
+    live = bool(args.robot_ip) or args.vurc
+    if args.sim and not args.vurc:
+        given = [f for f, v in (("--camera", args.camera), ("--calibration", args.calibration),
+                                ("--hsv", args.hsv)) if v is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: for --robot-ip (or --sim --vurc); --sim uses the twin's "
+                              f"measurement model")
+    if live and args.seed is not None:
+        raise ConfigError("--seed is for --sim (the twin in simulated time); a run through a controller has "
+                          "no seed to set")
+    if args.sim and args.camera is not None:
+        raise ConfigError("--camera is for --robot-ip; --sim --vurc uses the twin's camera")
     if args.tilt_deg > cfg.limits.max_tilt_deg:
         raise ConfigError(f"--tilt-deg {args.tilt_deg:g}: expected at most [limits] max_tilt_deg "
                           f"({cfg.limits.max_tilt_deg:g})")
@@ -308,15 +329,22 @@ def run_latency(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.out}: exists (add --overwrite to replace it)")
     if args.out.parent and not args.out.parent.is_dir():
         raise ConfigError(f"{args.out}: its folder {args.out.parent} does not exist")
-    from urbop.sim.latency import run_twin_experiment
-    from urbop.sim.truth import twin_truth
+    if live:
+        return _latency_live(cfg, args)
+    return _latency_twin(cfg, args)
 
-    ex = run_twin_experiment(cfg, tilt_rad=math.radians(args.tilt_deg), trials=args.trials, seed=args.seed)
-    if ex.fell_off:
-        raise CalibrationError(f"the ball rolled off the plate during trial {len(ex.trials)}: use smaller "
-                               f"--tilt-deg than {args.tilt_deg:g}")
+
+def _estimate(cfg, trials) -> tuple[list[float], list[float]]:
+    """Per trial, the camera's and the arm's latency (the camera's only where the ball rolled far
+    enough to time it)."""
+    import numpy as np
+
+    from urbop.control.latency import estimate_arm_latency, estimate_camera_latency
+
     cams, arms = [], []
-    for axis, r in ex.trials:
+    for axis, r in trials:
+        if len(r.cmd_t_s) < 1 or len(r.tilt_t_s) < 10:
+            continue
         arm, _ = estimate_arm_latency(np.array(r.cmd_t_s), np.array(r.cmd_tilt_rad), np.array(r.tilt_t_s),
                                       np.array(r.tilt_rad), move_time_s=cfg.actuator.move_time_s
                                       if cfg.actuator.mode == "move" else 0.0,
@@ -326,6 +354,22 @@ def run_latency(args: argparse.Namespace) -> int:
         arms.append(arm)
         if math.isfinite(cam):
             cams.append(cam)
+    return cams, arms
+
+
+def _latency_twin(cfg, args: argparse.Namespace) -> int:
+    import statistics
+
+    from urbop.control.latency import latency_toml
+    from urbop.runio import write_text_atomic
+    from urbop.sim.latency import run_twin_experiment
+    from urbop.sim.truth import twin_truth
+
+    ex = run_twin_experiment(cfg, tilt_rad=math.radians(args.tilt_deg), trials=args.trials, seed=args.seed)
+    if ex.fell_off:
+        raise CalibrationError(f"the ball rolled off the plate during trial {len(ex.trials)}: use smaller "
+                               f"--tilt-deg than {args.tilt_deg:g}")
+    cams, arms = _estimate(cfg, ex.trials)
     if not cams:
         raise CalibrationError("the ball did not roll far enough in any trial to time the camera: use larger "
                                f"--tilt-deg than {args.tilt_deg:g}")
@@ -344,4 +388,151 @@ def run_latency(args: argparse.Namespace) -> int:
     print(f"  the twin's truth: camera {truth.camera_latency_s * 1e3:.1f} ms, arm {truth.arm_latency_s * 1e3:.1f} ms "
           f"(error {1e3 * (cam - truth.camera_latency_s):+.1f} / {1e3 * (arm - truth.arm_latency_s):+.1f} ms)")
     print(f"  wrote {args.out} (use it with: urbop sim --latency {args.out}, urbop run --latency {args.out})")
+    return 0
+
+
+def _latency_live(cfg, args: argparse.Namespace) -> int:
+    """The step experiment through the live path: on the arm at --robot-ip with a camera, or
+    (--sim --vurc) through the virtual controller with the twin's camera, whose [mismatch]
+    camera_latency_s delays each frame."""
+    import statistics
+
+    from urbop.commands.run import (RUN_SIM_MISMATCH, _check_source_calibrations, _connect_and_check,
+                                    _make_arm, _open_camera, check_sim_host)
+    from urbop.commands.sim import mismatch_changes
+    from urbop.control.latency import latency_toml
+    from urbop.errors import ConfigError, RobotError
+    from urbop.robot.latency_steps import StepExperiment
+    from urbop.robot.run import run_loop
+    from urbop.runio import write_text_atomic
+    from urbop.vision.calibration import load_calibration, load_hsv
+    from urbop.vision.detector import BallDetector, DetectorConfig
+
+    changed = mismatch_changes(cfg)
+    if args.robot_ip:
+        from urbop.robot.arm import check_robot_address
+
+        check_robot_address(args.robot_ip)
+        if changed:
+            raise ConfigError(f"[mismatch] describes the simulated twin; a calibration on a robot cannot apply it "
+                              f"(remove {', '.join(changed)})")
+        if args.calibration is None or args.hsv is None:
+            raise ConfigError("urbop calibrate latency --robot-ip needs --calibration FILE and --hsv FILE "
+                              "(see 'urbop calibrate plate' and 'urbop calibrate hsv')")
+    else:
+        other = [k for k in changed if k not in RUN_SIM_MISMATCH + ("camera_latency_s",)]
+        if other:
+            raise ConfigError(f"--sim --vurc applies [mismatch] camera_latency_s, {', '.join(RUN_SIM_MISMATCH)} "
+                              f"only, not {', '.join(other)} (the virtual controller's arm is its own; "
+                              f"--sim alone applies every key)")
+    exp = StepExperiment(math.radians(args.tilt_deg), args.trials)
+    where = "the arm at " + args.robot_ip if args.robot_ip else "the virtual controller and the twin's camera"
+    print(f"urbop calibrate latency: {args.trials} trials of {args.tilt_deg:g} deg steps on {where}; put the "
+          f"ball at rest near the plate's centre (Ctrl-C levels the plate and stops)")
+    geom_box = {}
+
+    def run(arm, source, cal, detector, on_started=None, extra_stop=None):
+        geom = _connect_and_check(arm, cfg)
+        geom_box["geom"] = geom
+
+        def stop_check() -> str:
+            if extra_stop is not None:
+                why = extra_stop()
+                if why:
+                    return why
+            return exp.stop_check()
+
+        return run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
+                        controller=exp, duration_s=None, on_tick=exp.on_tick, stop_check=stop_check,
+                        on_started=on_started, status=None)
+
+    log_args = argparse.Namespace(dry_run=False)
+    truth_line = ""
+    if args.robot_ip:
+        arm = _make_arm(args.robot_ip, cfg, log_args, None)
+        cal, hsv = load_calibration(args.calibration), load_hsv(args.hsv)
+        detector = BallDetector(DetectorConfig(hsv.hsv, hsv.radius_px))
+        source = _open_camera(args.camera if args.camera is not None else "0", cfg)
+        try:
+            _check_source_calibrations(source, cal, hsv)
+            try:
+                result = run(arm, source, cal, detector)
+            finally:
+                arm.disconnect()
+        finally:
+            source.close()
+    else:
+        from urbop.sim.camera import SyntheticCamera, synthetic_calibration, synthetic_hsv
+        from urbop.sim.rig import ArmPoseReader, RigCamera, SimRig
+        from urbop.sim.truth import twin_truth
+        from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess, free_host
+
+        cal = load_calibration(args.calibration) if args.calibration else synthetic_calibration(cfg.camera, cfg.plate, cfg.ball)
+        hsv = load_hsv(args.hsv) if args.hsv else synthetic_hsv(cfg.render, cal)
+        detector = BallDetector(DetectorConfig(hsv.hsv, hsv.radius_px))
+        cam_truth = twin_truth(cfg).camera_latency_s
+        with VurcProcess(host=check_sim_host(free_host()), rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True) as vurc:
+            arm = _make_arm(vurc.host, cfg, log_args, None)
+            recv = rig = None
+            try:
+                # The rig's ball follows the arm's actual pose, read on its own connection.
+                recv = ArmPoseReader(vurc.host, cfg.robot.rtde_frequency_hz)
+                rig = SimRig(cfg, lambda: geom_box["geom"].tilt_of_tcp_pose(recv.pose()) if "geom" in geom_box
+                             else (0.0, 0.0), (0.0, 0.0))
+                source = RigCamera(rig, SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render,
+                                                        seed=cfg.sim.seed), cfg.camera.fps, latency_s=cam_truth)
+                rig.start()
+                rig.release()
+
+                def rig_stop() -> str:
+                    if rig.error is not None:
+                        raise RobotError(f"the simulated rig failed: {rig.error}")
+                    return "fell_off" if rig.fell_off_at is not None else ""
+
+                result = run(arm, source, cal, detector, extra_stop=rig_stop)
+            finally:
+                if rig is not None:
+                    rig.stop()
+                if recv is not None:
+                    recv.close()
+                arm.disconnect()
+        ages = sorted(exp.ages)
+        age = ages[len(ages) // 2] if ages else math.nan
+        truth_line = (f"  the twin's truth: each frame handed over {cam_truth * 1e3:.1f} ms after its capture, the "
+                      f"detection in the loop {age * 1e3:.1f} ms after it (median, with rendering and detection); "
+                      f"the virtual controller's arm is its own")
+    s = result.streamer
+    tail = ("the plate was levelled and the arm stopped" if s.get("levelled") and s.get("arm_stopped")
+            else f"levelled {s.get('levelled')}, arm stopped {s.get('arm_stopped')}: {s.get('level', '')}")
+    if result.reason in ("interrupted", "terminated"):
+        sys.stderr.write(f"urbop calibrate latency: {result.reason} after {len(exp.windows)} of {args.trials} "
+                         f"trials; {tail}; nothing written\n")
+        return 130 if result.reason == "interrupted" else 143
+    if result.reason == "error" and result.error:
+        raise RobotError(f"{result.error} ({tail}; nothing written)")
+    if exp.error:
+        raise CalibrationError(f"{exp.error} ({tail}; nothing written)")
+    if result.reason == "fell_off":
+        raise CalibrationError(f"the ball rolled off the plate in trial {len(exp.windows) + 1}: use smaller "
+                               f"--tilt-deg than {args.tilt_deg:g} ({tail}; nothing written)")
+    if result.reason != "done":
+        raise CalibrationError(f"the experiment stopped ({result.reason}) after {len(exp.windows)} of "
+                               f"{args.trials} trials ({tail}; nothing written)")
+    cams, arms = _estimate(cfg, exp.records())
+    if not cams or not arms:
+        raise CalibrationError("the ball did not roll far enough in any trial to time the camera: use larger "
+                               f"--tilt-deg than {args.tilt_deg:g}")
+    cam, arm_lat = statistics.median(cams), statistics.median(arms)
+    made_by = (f"urbop calibrate latency on {where}: {len(exp.windows)} trials of {args.tilt_deg:g} deg steps; "
+               f"{_command_line()}")
+    extra = {"trials": len(exp.windows), "tilt_deg": args.tilt_deg,
+             "camera_latency_per_trial_s": [round(c, 4) for c in cams],
+             "arm_latency_per_trial_s": [round(a, 4) for a in arms]}
+    write_text_atomic(args.out, latency_toml(cam, arm_lat, made_by, extra))
+    spread = (max(cams) - min(cams)) * 1e3
+    print(f"urbop calibrate latency: camera {cam * 1e3:.1f} ms (trials spread {spread:.1f} ms), arm "
+          f"{arm_lat * 1e3:.1f} ms (spread {(max(arms) - min(arms)) * 1e3:.1f} ms), from {len(exp.windows)} trials; {tail}")
+    if truth_line:
+        print(truth_line)
+    print(f"  wrote {args.out} (use it with: urbop run --latency {args.out}, urbop sim --latency {args.out})")
     return 0

@@ -85,6 +85,26 @@ class SimRig:
         if self._thread is not None:
             self._thread.join(2.0)
 
+    def state_at(self, t_s: float) -> tuple[float, float]:
+        """The ball's (x, y) at ``t_s`` (monotonic) from the history, linear between samples
+        (the current state if ``t_s`` is newer than the last sample)."""
+        h = self.history
+        if not h or t_s >= h[-1].t_s:
+            state, _ = self.snapshot()
+            return (state[0], state[1])
+        lo, hi = 0, len(h) - 1
+        if t_s <= h[0].t_s:
+            return (h[0].x_m, h[0].y_m)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if h[mid].t_s <= t_s:
+                lo = mid
+            else:
+                hi = mid
+        a, b = h[lo], h[hi]
+        f = (t_s - a.t_s) / (b.t_s - a.t_s) if b.t_s > a.t_s else 0.0
+        return (a.x_m + (b.x_m - a.x_m) * f, a.y_m + (b.y_m - a.y_m) * f)
+
     def snapshot(self) -> tuple[plant.State, tuple[float, float]]:
         with self._lock:
             return self._state, self._tilt
@@ -134,10 +154,13 @@ class RigCamera(_Base):
     """A live-like frame source over a :class:`SimRig`: frames paced on the monotonic clock,
     whose ``truth`` is the true ball (x, y) in plate metres."""
 
-    def __init__(self, rig: SimRig, camera: SyntheticCamera, fps: float) -> None:
+    def __init__(self, rig: SimRig, camera: SyntheticCamera, fps: float, latency_s: float = 0.0) -> None:
         self.rig = rig
         self.camera = camera
         self.period = 1.0 / fps
+        # > 0: each frame is handed over this long after its capture (a webcam's pipeline), showing
+        # the ball where the rig's history had it then.
+        self.latency_s = float(latency_s)
         self._t0: float | None = None
         self._k = 0
         self.dropped = 0
@@ -146,6 +169,8 @@ class RigCamera(_Base):
                                "monotonic: time.monotonic() at the end of the exposure")
 
     def read(self) -> Frame | None:
+        if self.latency_s > 0:
+            return self._read_late()
         now = time.monotonic()
         if self._t0 is None:
             self._t0 = now
@@ -164,6 +189,29 @@ class RigCamera(_Base):
         image = self.camera.render([(state[0], state[1])] if on else None, self._k)
         frame = Frame(self._k, t, image, truth=(state[0], state[1]), dropped_before=dropped,
                       available_s=time.monotonic())
+        self._k += 1
+        self.dropped += dropped
+        self.frames += 1
+        return frame
+
+    def _read_late(self) -> Frame | None:
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now - self.latency_s             # the first frame was captured a latency ago
+        due = self._t0 + self._k * self.period + self.latency_s
+        dropped = 0
+        if now - due > self.period:
+            dropped = int((now - due) // self.period)
+            self._k += dropped
+            due = self._t0 + self._k * self.period + self.latency_s
+        wait = due - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        captured = due - self.latency_s
+        x, y = self.rig.state_at(captured)
+        on = self.rig.fell_off_at is None or self.rig.fell_off_at > captured
+        image = self.camera.render([(x, y)] if on else None, self._k)
+        frame = Frame(self._k, captured, image, truth=(x, y), dropped_before=dropped, available_s=time.monotonic())
         self._k += 1
         self.dropped += dropped
         self.frames += 1
