@@ -21,9 +21,23 @@ timing is pinned by the onset and by the reversal.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
+
+
+@dataclass
+class AxisRecord:
+    """One axis of a latency experiment (s, rad, m): the targets and when the arm took them,
+    the tilt it reported, the detections and when they were had."""
+    cmd_t_s: list[float] = dataclasses.field(default_factory=list)
+    cmd_tilt_rad: list[float] = dataclasses.field(default_factory=list)
+    tilt_t_s: list[float] = dataclasses.field(default_factory=list)
+    tilt_rad: list[float] = dataclasses.field(default_factory=list)
+    det_t_s: list[float] = dataclasses.field(default_factory=list)
+    det_pos_m: list[float] = dataclasses.field(default_factory=list)
 
 
 def move_response(t_s: np.ndarray, cmd_t_s: np.ndarray, cmd_tilt_rad: np.ndarray, delay_s: float,

@@ -28,7 +28,7 @@ import math
 from typing import Any
 
 from urbop.control.controller import ControlOutput, Measurement
-from urbop.sim.latency import AxisRecord
+from urbop.control.latency import AxisRecord
 
 XY = tuple[float, float]
 NAN2 = (math.nan, math.nan)

@@ -11,28 +11,17 @@ measurement model (projection, detector noise, the calibration's error).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from urbop.config import Config
+from urbop.control.latency import AxisRecord
 from urbop.sim import plant
 from urbop.sim.actuator import twin_actuator
 from urbop.sim.camera import synthetic_calibration
 from urbop.sim.truth import twin_truth
-
-
-@dataclass
-class AxisRecord:
-    """One axis of a latency experiment (s, rad, m)."""
-    cmd_t_s: list[float] = dataclasses.field(default_factory=list)
-    cmd_tilt_rad: list[float] = dataclasses.field(default_factory=list)
-    tilt_t_s: list[float] = dataclasses.field(default_factory=list)
-    tilt_rad: list[float] = dataclasses.field(default_factory=list)
-    det_t_s: list[float] = dataclasses.field(default_factory=list)
-    det_pos_m: list[float] = dataclasses.field(default_factory=list)
 
 
 @dataclass
