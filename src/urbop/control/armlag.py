@@ -28,7 +28,9 @@ XY = tuple[float, float]
 
 
 class ArmLatencyLearner:
-    EVERY_S = 0.5           # a fit about this often
+    EVERY_S = 0.5           # a fit about this often for the first EARLY_FITS fits ...
+    EARLY_FITS = 4
+    LATER_EVERY_S = 3.0     # ... then this often (an arm's latency does not change; a fit costs ~1 ms)
     WINDOW_S = 3.0          # over the targets of this last stretch
     MIN_TARGETS = 1         # ... at least this many
     MIN_SPAN_RAD = math.radians(0.5)   # ... moving the plate by this much in all (a ball at rest: no fit)
@@ -76,7 +78,7 @@ class ArmLatencyLearner:
         # one to learn from: the braking that follows it needs the latency); then EVERY_S.
         fit = self._fit(now_s)
         if self.fits:
-            self._next_fit = now_s + self.EVERY_S
+            self._next_fit = now_s + (self.EVERY_S if self.fits < self.EARLY_FITS else self.LATER_EVERY_S)
         return fit
 
     def _fit(self, now_s: float) -> float | None:
