@@ -41,12 +41,13 @@ class StepExperiment:
 
     def __init__(self, tilt_rad: float, trials: int, *, rest_s: float = 1.5, settle_s: float = 0.5,
                  still_m: float = 0.001, wait_s: float = 20.0, max_roll_m: float = 0.04,
-                 lost_s: float = 1.0) -> None:
+                 lost_s: float = 1.0, take_timeout_s: float = 3.0) -> None:
         if not (tilt_rad > 0 and trials >= 1):
             raise ValueError("tilt_rad must be positive and trials at least 1")
         self.tilt_rad, self.trials = float(tilt_rad), int(trials)
         self.rest_s, self.settle_s, self.still_m = rest_s, settle_s, still_m
         self.wait_s, self.max_roll_m, self.lost_s = wait_s, max_roll_m, lost_s
+        self.take_timeout_s = take_timeout_s
         self.reset()
 
     def reset(self) -> None:
@@ -117,7 +118,12 @@ class StepExperiment:
         if not self.taken or self.taken[-1][0] <= t:
             return False
         v = self.taken[-1][1]
-        return max(abs(v[0] - self._want[0]), abs(v[1] - self._want[1])) < math.radians(0.1)
+        if max(abs(v[0] - self._want[0]), abs(v[1] - self._want[1])) < math.radians(0.1):
+            return True
+        # The envelope may have shaped it (a rate or acceleration limit): any new value taken
+        # after it was given is it (the fit uses the targets as taken).
+        before = self.taken[-2][1] if len(self.taken) > 1 else (0.0, 0.0)
+        return max(abs(v[0] - before[0]), abs(v[1] - before[1])) > math.radians(0.01)
 
     def _still(self, now: float) -> XY | None:
         """Where the ball has been still for settle_s, with the plate level (else None)."""
@@ -158,6 +164,10 @@ class StepExperiment:
             self._give(now)
             self.phase = "trial"
         elif self.phase == "trial":
+            if now - self._given_at > self.take_timeout_s:
+                self.error = (f"the arm did not take a step target within {self.take_timeout_s:g} s (is the "
+                              f"streamer running at [actuator] rate_hz?)")
+                return
             if self._taken_since(self._given_at):
                 if self._plan:
                     self._give(now)
