@@ -73,6 +73,8 @@ import time
 
 from conftest import SRC
 
+SMALL_CAMERA = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"   # the tests' 640x360
+
 
 @pytest.mark.realtime
 def test_the_rigs_procedure_through_the_virtual_controller_recovers_the_cameras_latency(cli, tmp_path):
@@ -80,8 +82,7 @@ def test_the_rigs_procedure_through_the_virtual_controller_recovers_the_cameras_
     # following the arm's reported pose, its camera handing each frame over 110 ms late. What
     # the loop sees as the detection's age (capture to detection, with rendering) is the truth.
     conf = tmp_path / "twin.toml"
-    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
-                    "[mismatch]\ncamera_latency_s = 0.11\n")
+    conf.write_text(SMALL_CAMERA + "[mismatch]\ncamera_latency_s = 0.11\n")
     out = tmp_path / "latency.toml"
     p = cli("calibrate", "latency", "--sim", "--vurc", "--config", str(conf), "--trials", "4", "--out", str(out),
             timeout=240)
@@ -104,8 +105,7 @@ def test_the_rigs_procedure_through_the_virtual_controller_recovers_the_cameras_
 @pytest.mark.realtime
 def test_a_ball_that_rolls_off_stops_the_calibration_level_and_writes_nothing(cli, tmp_path):
     conf = tmp_path / "tilted.toml"
-    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
-                    "[mismatch]\nplate_level_error_deg = [3.0, 0.0]\n")
+    conf.write_text(SMALL_CAMERA + "[mismatch]\nplate_level_error_deg = [3.0, 0.0]\n")
     out = tmp_path / "latency.toml"
     p = cli("calibrate", "latency", "--sim", "--vurc", "--config", str(conf), "--out", str(out), timeout=240)
     assert p.returncode == 2, (p.stdout, p.stderr)                 # (a calibration error, as with --sim)
@@ -117,7 +117,7 @@ def test_a_ball_that_rolls_off_stops_the_calibration_level_and_writes_nothing(cl
 @pytest.mark.realtime
 def test_ctrl_c_during_the_calibration_levels_stops_and_writes_nothing(tmp_path):
     conf = tmp_path / "small.toml"
-    conf.write_text("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n")
+    conf.write_text(SMALL_CAMERA)
     out = tmp_path / "latency.toml"
     env = dict(os.environ, PYTHONPATH=str(SRC))
     proc = subprocess.Popen([sys.executable, "-m", "urbop", "calibrate", "latency", "--sim", "--vurc", "--config",
