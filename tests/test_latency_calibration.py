@@ -1,9 +1,17 @@
-"""urbop calibrate latency against the twin: it recovers the [mismatch] latencies it was not told."""
+"""urbop calibrate latency against the twin: it recovers the [mismatch] latencies it was not told;
+and the rig's procedure, through the live path and the virtual controller."""
 
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
+from conftest import SRC
 
 from urbop.config import load_config
 from urbop.control.latency import estimate_arm_latency, estimate_camera_latency, read_latency_file
@@ -64,15 +72,6 @@ def test_bad_latency_file_is_one_line(cli, tmp_path):
 
 
 # -- the rig's procedure: the live path, rehearsed through the virtual controller ------------
-import os
-import re
-import signal
-import subprocess
-import sys
-import time
-
-from conftest import SRC
-
 SMALL_CAMERA = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"   # the tests' 640x360
 
 
