@@ -498,9 +498,10 @@ def _latency_live(cfg, args: argparse.Namespace) -> int:
                 arm.disconnect()
         ages = sorted(exp.ages)
         age = ages[len(ages) // 2] if ages else math.nan
+        p10, p90 = (ages[len(ages) // 10], ages[(9 * len(ages)) // 10]) if ages else (math.nan, math.nan)
         truth_line = (f"  the twin's truth: each frame handed over {cam_truth * 1e3:.1f} ms after its capture, the "
-                      f"detection in the loop {age * 1e3:.1f} ms after it (median, with rendering and detection); "
-                      f"the virtual controller's arm is its own")
+                      f"detection in the loop {age * 1e3:.1f} ms after it (median, with rendering and detection; "
+                      f"10-90 % {p10 * 1e3:.1f}-{p90 * 1e3:.1f} ms); the virtual controller's arm is its own")
     s = result.streamer
     tail = ("the plate was levelled and the arm stopped" if s.get("levelled") and s.get("arm_stopped")
             else f"levelled {s.get('levelled')}, arm stopped {s.get('arm_stopped')}: {s.get('level', '')}")
