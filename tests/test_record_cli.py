@@ -42,6 +42,20 @@ def spawn(*args, cwd=None):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def finish(proc, timeout):
+    """``proc.communicate(timeout)``; a child that overruns is asked for its threads' stacks
+    (SIGUSR1: urbop prints them), then killed (no run left loading the machine for the rest of
+    the suite), and the failure shows the stacks."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"the run did not end within {timeout} s; its threads then:\n{err[-6000:]}") from None
+
+
 def wait_for_rows(path, n, proc, timeout_s=60.0):
     """Until ``path`` (a CSV flushed about every second) holds ``n`` data rows."""
     end = time.monotonic() + timeout_s
@@ -131,7 +145,7 @@ def test_sigterm_closes_a_sim_record_and_it_replays_exactly(tmp_path):
                  "--out", tmp_path / "out")
     wait_for_rows(tmp_path / "rec" / "frames.csv", 60, proc)
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    out, err = finish(proc, 60)
     assert proc.returncode == 130, err
     rec = open_record(tmp_path / "rec")            # closed: no --partial needed
     assert rec.meta["closed"] and not rec.meta["complete"] and rec.meta["end_reason"] == "terminated"
@@ -207,7 +221,7 @@ def test_ctrl_c_mid_run_leaves_a_closed_record_of_the_live_path_that_replays_exa
                  "--record", tmp_path / "rec", "--record-video", "huffyuv", "--out", tmp_path / "out")
     wait_for_rows(tmp_path / "rec" / "frames.csv", 45, proc)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    out, err = finish(proc, 60)
     assert proc.returncode == 130, err
     rec = open_record(tmp_path / "rec")
     assert rec.meta["kind"] == "run-sim" and rec.meta["closed"] and not rec.meta["complete"]

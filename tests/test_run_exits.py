@@ -290,3 +290,25 @@ def test_a_second_ctrl_c_while_levelling_stops_at_once():
     assert arm.stopped
     assert res.ended_s - Interrupted.at < 1.2     # 0.2 s to the second Ctrl-C, then at once: not 2 s of levelling
     assert res.streamer["final_inclination_deg"] > 1.0          # it really was tilted: stopped where it was
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
+    """What a command that does not stop is doing, without a debugger: ``kill -USR1 PID``."""
+    from urbop.sim.vurc.launcher import free_host
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    proc = subprocess.Popen([sys.executable, "-m", "urbop", "vurc", "--host", free_host()], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        assert proc.poll() is None                     # it printed and went on
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "Current thread" in err or "Thread 0x" in err, err
+    assert 'File "' in err, err

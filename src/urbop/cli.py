@@ -117,8 +117,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     prog = f"urbop {args.command}"
+    _stacks_on_sigusr1()
     code = _run_command(args, prog)
     return code
+
+
+def _stacks_on_sigusr1() -> None:
+    """``kill -USR1 PID`` prints every thread's stack to stderr and lets the command go on: what
+    a run that does not stop is doing, without a debugger (the tests send it before they kill a
+    child that overran its time)."""
+    import faulthandler
+    import signal
+
+    if hasattr(signal, "SIGUSR1") and not faulthandler.is_enabled():
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+        except (ValueError, RuntimeError, OSError):
+            pass            # not the main thread, or no usable stderr: nothing to print to
 
 
 def _run_command(args: argparse.Namespace, prog: str) -> int:
