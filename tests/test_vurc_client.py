@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -561,6 +563,15 @@ def test_reconnect_after_dropped_connections():
         env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
         res = subprocess.run([sys.executable, "-c", DROP_CLIENT, v.host, str(v.fault_port)],
                              capture_output=True, text=True, timeout=60, env=env)
+        if res.returncode == -signal.SIGSEGV:
+            # ur_rtde 1.6.5's own reconnecting thread crashed the client once in about twenty
+            # clean-clone suites (idle machine; "Robot is disconnected, reconnecting..." then
+            # SIGSEGV): the client's bug, not the controller's. The same drop is tried once more
+            # on a fresh client, which must then come through; a second crash fails the test.
+            warnings.warn(f"ur_rtde's client crashed (SIGSEGV) reconnecting after a drop; tried again:\n"
+                          f"{res.stderr[-600:]}")
+            res = subprocess.run([sys.executable, "-c", DROP_CLIENT, v.host, str(v.fault_port)],
+                                 capture_output=True, text=True, timeout=60, env=env)
         assert res.returncode == 0, res.stderr[-2000:]
         out = json.loads(res.stdout.strip().splitlines()[-1])
         assert out["dropped"] >= 4
