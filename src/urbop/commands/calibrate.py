@@ -419,6 +419,7 @@ def _latency_live(cfg, args: argparse.Namespace) -> int:
         if args.calibration is None or args.hsv is None:
             raise ConfigError("urbop calibrate latency --robot-ip needs --calibration FILE and --hsv FILE "
                               "(see 'urbop calibrate plate' and 'urbop calibrate hsv')")
+        cal, hsv = load_calibration(args.calibration), load_hsv(args.hsv)    # before anything is said or opened
     else:
         other = [k for k in changed if k not in RUN_SIM_MISMATCH + ("camera_latency_s",)]
         if other:
@@ -450,7 +451,6 @@ def _latency_live(cfg, args: argparse.Namespace) -> int:
     truth_line = ""
     if args.robot_ip:
         arm = _make_arm(args.robot_ip, cfg, log_args, None)
-        cal, hsv = load_calibration(args.calibration), load_hsv(args.hsv)
         detector = BallDetector(DetectorConfig(hsv.hsv, hsv.radius_px))
         source = _open_camera(args.camera if args.camera is not None else "0", cfg)
         try:

@@ -43,7 +43,6 @@ class ArmLatencyLearner:
 
     def __init__(self, latency_s: float, move_time_s: float, max_rate_rad_s: float, max_s: float = 0.25) -> None:
         self.latency_s = float(latency_s)
-        self.initial_s = float(latency_s)
         self.move_time_s = float(move_time_s)
         self.max_rate = float(max_rate_rad_s) if max_rate_rad_s > 0 else math.inf
         # The longest a move at the rate limit takes beyond move_time_s (a full swing, 2 x 7 deg).
@@ -55,12 +54,6 @@ class ArmLatencyLearner:
         self.fits = 0
         self.changes = 0
         self.last_fit: dict[str, float] | None = None
-
-    def reset(self) -> None:
-        """A new run: forget the data, keep what was learned (the arm is the same arm)."""
-        self._targets.clear()
-        self._reads.clear()
-        self._next_fit = None
 
     def observe(self, now_s: float, applied: XY, target: XY | None, taken_s: float | None) -> float | None:
         """One decision's view; returns a new latency when one is learned, else None."""
