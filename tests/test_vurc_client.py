@@ -409,6 +409,43 @@ def test_the_program_stops_when_the_watchdog_kicks_stop(vurc, ready):
     assert any("watchdog" in text for _, text in vurc.faults.log())
 
 
+
+def test_a_twin_starved_of_cpu_does_not_blame_the_client_for_its_own_stall(vurc, ready):
+    """The twin stopped (SIGSTOP) for 0.8 s while the client kicks the 2 Hz watchdog at 20 Hz:
+    the kicks wait in the socket, and a real controller, never starved, would have taken them in
+    on time. The program runs on; the controller log says the twin woke late; the watchdog still
+    stops the program once the kicks really stop. (Before: the queued kicks were stamped with the
+    last cycle before the stall, and the watchdog stopped the program.)"""
+    c, r, io, d = ready
+    n0 = len(vurc.faults.log())
+    assert c.setWatchdog(2.0)
+    stop = threading.Event()
+
+    def kick():
+        while not stop.is_set():
+            c.kickWatchdog()
+            time.sleep(0.05)
+
+    kicker = threading.Thread(target=kick, daemon=True)
+    kicker.start()
+    try:
+        time.sleep(0.3)
+        os.kill(vurc.pid, signal.SIGSTOP)
+        try:
+            time.sleep(0.8)
+        finally:
+            os.kill(vurc.pid, signal.SIGCONT)
+        time.sleep(0.3)
+        assert c.isProgramRunning(), vurc.faults.log()[n0:]
+    finally:
+        stop.set()
+        kicker.join(2.0)
+    log = [t for _, t in vurc.faults.log()[n0:]]
+    assert any("woke" in t and "late (the twin starved of CPU)" in t for t in log), log
+    assert not any("watchdog" in t for t in log), log
+    wait_for(lambda: not c.isProgramRunning(), timeout=2.0, what="the watchdog to stop the program")
+
+
 # -- safety ---------------------------------------------------------------------------------
 def test_a_servo_command_over_the_joint_speed_limit_is_a_protective_stop(vurc, ready):
     c, r, io, d = ready

@@ -205,10 +205,16 @@ class VirtualController:
         if self.latency_s > 0.0 or self.delayed:
             self.delayed.append((now + self.latency_s, values))
         else:
-            self._apply_inputs(values)
+            self._apply_inputs(values, now)
 
-    def _apply_inputs(self, values: list[tuple[str, Any]]) -> None:
-        now = self.now
+    def _apply_inputs(self, values: list[tuple[str, Any]], arrived: float = -math.inf) -> None:
+        # An input counts as updated when it arrived, not at the last cycle before it was read:
+        # a twin woken late (starved of CPU) reads what came meanwhile, then runs the missed
+        # cycles, and a register the client kept updating must not look stale to the watchdog
+        # in them (a real controller is never starved). A CI at load saw "not updated for
+        # 0.500 s" twice; whether the twin or the client had starved, its log did not say (the
+        # twin now says when it woke late).
+        now = max(self.now, arrived)
         io: dict[str, Any] = {}
         for name, v in values:
             self.input_updated[name] = now

@@ -41,6 +41,7 @@ RTDE_SNDBUF = 256 * 1024
 # A late wake-up runs the missed cycles, at most this many (0.5 s); beyond that the missed
 # cycles are dropped and the controller's timestamp falls behind the wall clock by as much.
 MAX_CATCH_UP_CYCLES = 250
+STARVED_LOG_S = 0.1     # a cycle loop this late says so in the controller log
 # A program received on a script port starts this long after its last line arrived (a real
 # controller compiles it first and takes longer; see Server.queue_program).
 PROGRAM_START_S = 0.02
@@ -562,25 +563,25 @@ class Server:
         counters = ctrl.counters
         while self.running:
             timeout = next_tick - monotonic()
-            events = select(timeout if timeout > 0 else 0)
-            for key, mask in events:
-                data = key.data
-                if isinstance(data, tuple):
-                    self._accept(key.fileobj, *data)
-                    continue
-                if mask & selectors.EVENT_READ and not data.closed:
-                    data.on_readable()
-                if mask & selectors.EVENT_WRITE and not data.closed:
-                    data.on_writable()
+            self._handle(select(timeout if timeout > 0 else 0))
             now = monotonic()
             if now < next_tick:
                 continue
+            if now - next_tick > dt:
+                # Woken late (starved of CPU, or stopped): what arrived meanwhile is read before
+                # the missed cycles run, as a real controller, never starved, would have had it
+                # in time (else a watchdog kicked on time looks stale in those cycles).
+                self._handle(select(0))
             if self.ctrl.starting:
                 self.start_due_programs(now)
             due = int((now - next_tick) / dt) + 1
             late = now - next_tick
             if late > counters["max_cycle_lateness_s"]:
                 counters["max_cycle_lateness_s"] = late
+            if late > STARVED_LOG_S:
+                # Said in the controller log, so a failure under load tells whose stall it was
+                # (a real controller runs on its own real-time machine and never says this).
+                ctrl.log_text(f"vurc: its cycle loop woke {late:.3f} s late (the twin starved of CPU)")
             if due > 1:
                 counters["overruns"] += due - 1
             n = min(due, MAX_CATCH_UP_CYCLES)
@@ -594,6 +595,17 @@ class Server:
             if self.parent_pid is not None and ctrl.cycles % 250 == 0 and os.getppid() != self.parent_pid:
                 self.running = False      # the launcher's process is gone: do not linger
         self.close()
+
+    def _handle(self, events) -> None:
+        for key, mask in events:
+            data = key.data
+            if isinstance(data, tuple):
+                self._accept(key.fileobj, *data)
+                continue
+            if mask & selectors.EVENT_READ and not data.closed:
+                data.on_readable()
+            if mask & selectors.EVENT_WRITE and not data.closed:
+                data.on_writable()
 
     def _stream(self, now: float, final: int, late: bool = False) -> None:
         """Send the data packages due at the current cycle; ``final`` is the last cycle of
