@@ -166,8 +166,10 @@ def test_a_camera_that_dies_mid_run_ends_the_run_and_stops_the_arm():
 
 @pytest.mark.parametrize("sig, reason", [("SIGINT", "interrupted"), ("SIGTERM", "terminated")])
 def test_a_signal_whose_exception_a_finalizer_dropped_still_ends_the_run(sig, reason, monkeypatch):
-    """Python drops an exception raised inside a finalizer; a signal's exception can be raised
-    there (it comes at whatever bytecode runs next). The run still ends, the arm stopped."""
+    """Python drops an exception raised inside a finalizer, and a handler that raises would
+    raise there (a signal's handler runs at whatever bytecode comes next). The loop's handler
+    only notes the signal, so nothing is raised (or dropped) in the finalizer, and the run ends
+    at the next frame's boundary, the arm stopped."""
     import os
     import signal
     import sys
@@ -197,7 +199,7 @@ def test_a_signal_whose_exception_a_finalizer_dropped_still_ends_the_run(sig, re
             pass
 
     res = run_on_rig(cfg, arm, geom, rig, cal, det, Camera(), duration_s=3.0)
-    assert len(dropped) == 1                  # the signal's exception was indeed dropped
+    assert dropped == []                      # nothing was raised in the finalizer (the handler only notes)
     assert res.reason == reason and 10 <= res.frames <= 11 and arm.stopped
 
 

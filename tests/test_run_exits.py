@@ -292,6 +292,34 @@ def test_a_second_ctrl_c_while_levelling_stops_at_once():
     assert res.streamer["final_inclination_deg"] > 1.0          # it really was tilted: stopped where it was
 
 
+
+@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "interrupted"), (signal.SIGTERM, "terminated")])
+def test_a_signal_mid_frame_ends_the_run_at_the_frames_boundary(sig, reason):
+    """A signal that comes while a frame's row is being written (here: a record hook that sleeps
+    50 ms) ends the run after that row, not inside it: every frame counted is a row written (a
+    CI once had 31 rows on disk for 32 frames, the exception raised wherever the main thread
+    was; inside a queue's lock such an exception can hang the run for good)."""
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    written = []
+
+    def record(row, frame):
+        if len(written) == 10:
+            os.kill(os.getpid(), sig)
+        time.sleep(0.05)                  # the handler runs in here
+        written.append(row)
+
+    rig.start()
+    try:
+        res = run_loop(cfg, source=src, arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=10.0, on_frame=record)
+    finally:
+        rig.stop()
+    assert res.reason == reason
+    assert res.frames == len(written) == len(res.rows) == 11
+    assert arm.stopped
+
+
 def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
     """What a command that does not stop is doing, without a debugger: ``kill -USR1 PID``."""
     from urbop.sim.vurc.launcher import free_host

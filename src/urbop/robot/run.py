@@ -12,6 +12,7 @@ arm (servoStop/stopL, stopScript); the caller disconnects and closes the record.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import signal
@@ -117,21 +118,24 @@ def home_geometry(cfg: Config, current_pose: np.ndarray) -> PlateGeometry:
 
 
 class StopSignals:
-    """Ctrl-C (SIGINT) and SIGTERM for the 30 Hz loop, noted as well as raised.
+    """Ctrl-C (SIGINT) and SIGTERM for the loops: noted by the handler, raised by :meth:`check`.
 
-    Python raises a signal handler's exception at whatever bytecode the main thread runs next,
-    and one raised inside a finalizer (``__del__``, a weakref callback, a garbage collection)
-    is printed and dropped. A run once went on for its whole duration after a SIGINT. So the
-    handler notes the signal first, and the loop calls :meth:`check` every frame: a signal whose
-    exception was lost still ends the run, one frame later, the same way.
+    Python raises a signal handler's exception at whatever bytecode the main thread runs next:
+    inside a finalizer it is printed and dropped (a run once went on for its whole duration
+    after a SIGINT), between a frame's count and its row it leaves the record a row short (a CI:
+    31 rows for 32 frames), and inside a queue's or a lock's critical section it can leave a
+    lock held for good (a recorded sim once hung after its SIGTERM, its video thread waiting on
+    an empty queue and the main thread joining it). So by default the handler only notes the
+    signal, and the loop calls :meth:`check` at a frame's boundary, where the exception leaves
+    everything whole; the loops never block for long between two checks (a frame period).
 
-    ``raise_at_once=False`` only notes: for loops that never block long (the batch sims), which
-    then stop at a frame's boundary rather than wherever a handler's exception would land (a
-    recorded sim once hung for good after its SIGTERM: its video thread waiting on an empty
-    queue, the main thread joining it)."""
+    :meth:`raising` is for the waits that have nothing half-done to leave (the join while the
+    plate levels after the loop): there a signal raises at once, so a second Ctrl-C cuts the
+    levelling short. ``raise_at_once=True`` raises everywhere (the old way; nothing uses it)."""
 
-    def __init__(self, raise_at_once: bool = True) -> None:
+    def __init__(self, raise_at_once: bool = False) -> None:
         self.received: int | None = None
+        self.count = 0
         self.raise_at_once = raise_at_once
 
     @property
@@ -145,6 +149,7 @@ class StopSignals:
             return lambda: None
 
         def handler(signum, frame):  # noqa: ARG001
+            self.count += 1
             if self.raise_at_once:
                 self.received = signum
                 self.check()
@@ -157,6 +162,15 @@ class StopSignals:
             for sig, h in old.items():
                 signal.signal(sig, h)
         return restore
+
+    @contextlib.contextmanager
+    def raising(self):
+        """Within: a signal that comes raises at once (for a wait with nothing half-done)."""
+        before, self.raise_at_once = self.raise_at_once, True
+        try:
+            yield
+        finally:
+            self.raise_at_once = before
 
     def check(self) -> None:
         if self.received == signal.SIGINT:
@@ -350,7 +364,9 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
                 if not dry_run:
                     if streamer.alive() and result.reason:
                         event("levelling", {"reason": result.reason})
-                    streamer.level_and_stop(timeout_s=LEVEL_TIMEOUT_S)
+                    with signals.raising():       # a second Ctrl-C cuts the wait short
+                        streamer.level(timeout_s=LEVEL_TIMEOUT_S)
+                    streamer.stop()
                 else:
                     streamer.stop()
             except (KeyboardInterrupt, Terminated):

@@ -246,7 +246,14 @@ class Streamer:
     def level_and_stop(self, timeout_s: float = 2.0) -> None:
         """Level the plate (towards (0, 0) at the envelope's rate), then stop: the exit of every
         run whose arm is reachable. Bounded: after ``timeout_s`` the arm is stopped wherever it
-        is, and :attr:`levelled` says so. A KeyboardInterrupt meanwhile (a second Ctrl-C) is the
+        is, and :attr:`levelled` says so."""
+        self.level(timeout_s)
+        self.stop()
+
+    def level(self, timeout_s: float = 2.0) -> None:
+        """The first half of :meth:`level_and_stop`: ask for the plate level and wait (at most
+        ``timeout_s`` plus a stall's recovery) for the thread to leave. Only a join: a
+        KeyboardInterrupt meanwhile (a second Ctrl-C) leaves nothing half-done, and is the
         caller's to turn into :meth:`stop` at once."""
         if self.alive() and not self.dry_run and not self._leveling.is_set():
             self._level_until = self.clock() + timeout_s
@@ -254,7 +261,6 @@ class Streamer:
         if self._thread is not None:
             # The thread leaves by itself when level (or out of time, or after a stall it waits out).
             self._thread.join(timeout_s + self.stall_recover_s + 1.0)
-        self.stop()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the thread; the arm is stopped by the thread on its way out."""
