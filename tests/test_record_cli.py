@@ -1,6 +1,7 @@
 """Records and replay as a user meets them: the sample record in recordings/, records that
 survive Ctrl-C, SIGTERM and SIGKILL, plain videos and image folders, one-line errors."""
 
+import csv
 import json
 import math
 import os
@@ -233,6 +234,33 @@ def test_ctrl_c_mid_run_leaves_a_closed_record_of_the_live_path_that_replays_exa
     assert code == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["frames"] >= 45 and s["compare"]["identical"], s["compare"]["first_difference"]
+
+
+
+def test_a_ctrl_c_while_the_outputs_are_written_waits_for_them(tmp_path):
+    """The loop has ended (its "stopped" event is on disk) and a Ctrl-C comes while the record,
+    the CSVs, summary.json and the plots are written: it is held and said, the outputs are
+    finished whole, then it acts (exit 130)."""
+    (tmp_path / "small.toml").write_text(SMALL_TOML)
+    proc = spawn("run", "--sim", "--config", tmp_path / "small.toml", "--duration", 2, "--quiet",
+                 "--record", tmp_path / "rec", "--out", tmp_path / "out")
+    events = tmp_path / "out" / "events.jsonl"
+    end = time.monotonic() + 90
+    while not (events.exists() and '"stopped"' in events.read_text()):
+        assert proc.poll() is None and time.monotonic() < end, "the run ended before its loop's end was seen"
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    out, err = finish(proc, 60)
+    assert proc.returncode == 130, err
+    assert "finishing the run's outputs first (Ctrl-C again to abandon them)" in err, err
+    assert "Traceback" not in err
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["reason"] == "duration" and s["streamer"]["arm_stopped"] is True
+    with open(tmp_path / "out" / "trajectory.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == s["frames"] > 0
+    assert (tmp_path / "out" / "trajectory.png").exists()
+    rec = open_record(tmp_path / "rec")
+    assert rec.meta["closed"] and rec.meta["complete"] and len(rec.frames) == s["frames"]
 
 
 @pytest.mark.slow

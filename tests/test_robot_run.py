@@ -321,3 +321,38 @@ def test_a_corner_verdict_that_did_not_complete_is_asked_again():
                    controller=make_controller(cfg), duration_s=0.3)
     assert res.reason == "duration", res.error
     assert arm.asked == len(SafetyEnvelope(EnvelopeLimits.from_config(cfg.limits), geom).extreme_poses()) + 1
+
+
+def test_signals_held_while_the_outputs_are_written_act_once_they_are():
+    """After the loop, a Ctrl-C or SIGTERM waits for the outputs (SignalsHeld): noted and said,
+    delivered again at release; a second one while held raises at once."""
+    import os
+    import signal
+
+    from urbop.robot.run import SignalsHeld, Terminated, install_sigterm
+
+    restore = install_sigterm()
+    try:
+        for sig, exc in ((signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)):
+            held = SignalsHeld("t")
+            held.hold()
+            os.kill(os.getpid(), sig)
+            written = [sum(range(k)) for k in range(20000)]        # the handler runs in here
+            assert len(written) == 20000 and held.received == sig  # ... and the work went on
+            with pytest.raises(exc):
+                held.release()                                     # delivered now
+            held = SignalsHeld("t")
+            held.hold()
+            with pytest.raises(exc):
+                os.kill(os.getpid(), sig)
+                os.kill(os.getpid(), sig)                          # the second: at once
+                for _ in range(20000):
+                    pass
+            held.release()                                         # nothing left to deliver
+        # released: the command's own handlers are back
+        with pytest.raises(Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(20000):
+                pass
+    finally:
+        restore()

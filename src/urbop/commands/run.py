@@ -55,15 +55,35 @@ OUTPUTS = ("summary.json", "trajectory.csv", "ticks.csv", "events.jsonl", "traje
            "controller_log.txt")
 
 
+class _Held:
+    """The command's :class:`~urbop.robot.run.SignalsHeld`, made on first use (robot.run is
+    not imported for ``urbop --help``)."""
+    _held = None
+
+    def __getattr__(self, name):
+        if _Held._held is None:
+            from urbop.robot.run import SignalsHeld
+            _Held._held = SignalsHeld("urbop run")
+        return getattr(_Held._held, name)
+
+
+OUTPUTS_HELD = _Held()
+
+
 def run(args: argparse.Namespace) -> int:
     """SIGTERM is an exception for the whole command, not only inside the loop: one that comes
-    while connecting or writing the outputs still runs every ``finally`` (the arm disconnected,
-    its program stopped) and ends in one line with exit 143, never a silent death."""
+    while connecting still runs every ``finally`` (the arm disconnected, its program stopped)
+    and ends in one line with exit 143, never a silent death. Once the loop has ended, a
+    Ctrl-C or SIGTERM waits until the outputs are written (``OUTPUTS_HELD``; a second one
+    abandons them)."""
     from urbop.robot.run import Terminated, install_sigterm
 
     restore = install_sigterm()
     try:
-        return _run(args)
+        try:
+            return _run(args)
+        finally:
+            OUTPUTS_HELD.release()       # a signal held while the outputs were written acts now
     except Terminated:
         sys.stderr.write("urbop run: terminated (SIGTERM) before the loop ran or after it ended\n")
         return 143
@@ -198,6 +218,7 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> in
             _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
             raise
         finally:
+            OUTPUTS_HELD.hold()              # the loop is over: the outputs are finished first
             writers.close(result)
     finally:
         source.close()
@@ -352,6 +373,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
                 _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
                 raise
             finally:
+                OUTPUTS_HELD.hold()          # the loop is over: the outputs are finished first
                 writers.close(result)
         finally:
             if rig is not None:

@@ -179,6 +179,49 @@ class StopSignals:
             raise Terminated()
 
 
+class SignalsHeld:
+    """Ctrl-C and SIGTERM held while a run's outputs are written (after its loop): from
+    :meth:`hold` on the first one is noted (and said, on stderr), not raised, so the record,
+    the CSVs and summary.json are finished whole; :meth:`release` restores the handlers and
+    delivers the noted signal again (its own handler raises then: exit 130 or 143, the outputs
+    complete). A second one while held raises at once: the way out of a write that hangs.
+    Main thread only; elsewhere it holds nothing."""
+
+    def __init__(self, prog: str = "urbop") -> None:
+        self.prog = prog
+        self.received: int | None = None
+        self._restore: Callable[[], None] | None = None
+
+    def hold(self) -> None:
+        if self._restore is not None or threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum, frame):  # noqa: ARG001
+            if self.received is None:
+                self.received = signum
+                again = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+                sys.stderr.write(f"{self.prog}: finishing the run's outputs first ({again} again to abandon them)\n")
+                return
+            self.release(deliver=False)
+            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
+
+        old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def restore() -> None:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        self._restore = restore
+
+    def release(self, deliver: bool = True) -> None:
+        if self._restore is None:
+            return
+        self._restore()
+        self._restore = None
+        sig, self.received = self.received, None
+        if deliver and sig is not None:
+            signal.raise_signal(sig)
+
+
 def install_sigterm() -> Callable[[], None]:
     """Turn SIGTERM into :class:`Terminated` in the main thread; returns a restore function."""
     if threading.current_thread() is not threading.main_thread():
