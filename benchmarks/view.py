@@ -19,12 +19,19 @@ with the median over rounds of the ratio to the same round's run without a page 
 the page latency: capture of a frame -> the page's "drawn" reply for it (an upper bound on
 capture -> shown by one loopback message; /stats.json of the view) and the frames it drew.
 
-    python benchmarks/view.py [--runs 3] [--duration 8] [--config FILE] [--conditions none,socket,root,user,user-nice10]
+With ``--rig``, the runs are ``urbop run --robot-ip`` as on a rig instead: one virtual controller
+for the whole benchmark (its own process, SCHED_FIFO 30 where permitted, as a real controller is
+its own machine), and as the camera a video of a ball circling the plate (rendered once by the
+twin's camera at the config's size, decoded at 30 Hz as a webcam's MJPEG stream is), so no twin
+physics, renderer or pose reader shares urbop's process or its interpreter lock.
+
+    python benchmarks/view.py [--runs 3] [--duration 8] [--config FILE] [--rig] [--conditions none,socket,root,user,user-nice10]
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import resource
@@ -40,6 +47,7 @@ import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
@@ -166,9 +174,16 @@ def read_view_url(p: subprocess.Popen) -> str:
     raise SystemExit(f"no view URL: {p.stderr.read()}")
 
 
-def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None) -> dict:
+def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None,
+            rig: dict | None = None) -> dict:
     out = workdir / tag
-    cmd = [sys.executable, "-m", "urbop", "run", "--sim", "--quiet", "--duration", str(duration), "--out", str(out)]
+    if rig is None:
+        cmd = [sys.executable, "-m", "urbop", "run", "--sim"]
+    else:
+        rig["vurc"].faults.home()
+        cmd = [sys.executable, "-m", "urbop", "run", "--robot-ip", rig["vurc"].host, "--camera", str(rig["video"]),
+               "--calibration", str(rig["cal"]), "--hsv", str(rig["hsv"])]
+    cmd += ["--quiet", "--duration", str(duration), "--out", str(out)]
     if config:
         cmd += ["--config", config]
     if page is not None:
@@ -208,17 +223,48 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     if p.returncode != 0:
         return {"failed": f"exit {p.returncode}: {err.strip().splitlines()[-1] if err.strip() else ''}"}
     s = json.loads((out / "summary.json").read_text())
+    with open(out / "trajectory.csv") as fh:
+        proc_ms = [1000 * float(r["processing_s"]) for r in csv.DictReader(fh) if r["processing_s"]]
+    with open(out / "ticks.csv") as fh:
+        late_ms = [1000 * float(r["lateness_s"]) for r in csv.DictReader(fh) if r["lateness_s"]]
     return {"frame_to_command_p99_ms": s["processing_ms"]["p99"],
+            "samples": {"frame_to_command_p99_ms": proc_ms, "lateness_p99_ms": late_ms},
             "lateness_p99_ms": 1000 * s["streamer"]["lateness"]["p99_s"],
             "overruns": s["streamer"]["overruns"], "frames": s["frames"], "view": stats,
             "realtime": (s["streamer"].get("realtime"), s["streamer"].get("client_realtime"),
                          s["streamer"].get("loop_realtime", "not asked"),
-                         (s.get("virtual_controller") or {}).get("scheduling", "?")),
+                         (s.get("virtual_controller") or {}).get("scheduling", rig["vurc"].scheduling if rig else "?")),
             # CPU of urbop with its virtual controller and ur_rtde worker, and of the browser, per
             # second of the run (cores busy).
             "urbop_cores": (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / s["duration_s"],
             "browser_cores": browser_s / s["duration_s"],
             "load": os.getloadavg()[0]}
+
+
+def make_rig(tmp: str, config: str | None, duration: float) -> dict:
+    """The --rig material: a video of a ball circling the plate at the config's camera size,
+    its calibrations, and a virtual controller (started here, stopped by the caller)."""
+    import math
+
+    import cv2
+
+    from urbop.config import load_config
+    from urbop.sim.camera import SyntheticCamera, write_synthetic_calibration
+    from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
+
+    cfg = load_config(config)
+    d = Path(tempfile.mkdtemp(dir=tmp))
+    cal, hsv = write_synthetic_calibration(str(d), cfg.camera, cfg.plate, cfg.ball, cfg.render)
+    cam = SyntheticCamera(cfg.camera, cfg.plate, cfg.ball, cfg.render, seed=7)
+    fps = cfg.camera.fps
+    video = d / "ball.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), fps, (cfg.camera.width_px, cfg.camera.height_px))
+    for i in range(int((duration + 3.0) * fps)):
+        a = 2 * math.pi * i / (4.0 * fps)                     # once round every 4 s, 3 cm out
+        w.write(cam.render([(0.03 * math.cos(a), 0.03 * math.sin(a))], i))
+    w.release()
+    vurc = VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True).start()
+    return {"video": video, "cal": Path(cal), "hsv": Path(hsv), "vurc": vurc}
 
 
 CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
@@ -235,6 +281,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="runs per condition (default 3)")
     ap.add_argument("--duration", type=float, default=8.0, help="seconds per run (default 8)")
     ap.add_argument("--config", help="a config file for the runs (default urbop's: the 1080p twin camera)")
+    ap.add_argument("--rig", action="store_true",
+                    help="urbop run --robot-ip against one virtual controller, a video as the camera (see above)")
     ap.add_argument("--conditions", default="none,socket,root,user,user-nice10",
                     help="which, in this order, each run: " + ", ".join(f"{k} ({v[0]})" for k, v in CONDITIONS.items())
                          + " (default all; 'none' always first: the ratios are to it)")
@@ -253,6 +301,7 @@ def main() -> None:
     sock = SocketClient()
     failed: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
+        rig = make_rig(tmp, a.config, a.duration) if a.rig else None
         pages, ctxs, udds = {}, [], {}
         for k in keys:
             spec = CONDITIONS[k][1]
@@ -272,7 +321,7 @@ def main() -> None:
             # condition is compared with the run without a page of the same round.
             for k in keys[run % len(keys):] + keys[:run % len(keys)]:
                 name, pg = CONDITIONS[k][0], pages[k]
-                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config)
+                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config, rig)
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)
@@ -293,6 +342,8 @@ def main() -> None:
                       + (f"; chromium threads by nice {dict(sorted(nices.items()))}" if nices else ""), flush=True)
         for ctx in ctxs:
             ctx.close()
+        if rig is not None:
+            rig["vurc"].stop()
     done = [k for k in keys if res[k]]
     if "none" not in done:
         raise SystemExit("no run without a page succeeded: nothing to compare with")
@@ -306,7 +357,8 @@ def main() -> None:
         rs = [r[m] / base_of[r["round"]][m] for r in res[k] if r["round"] in base_of and base_of[r["round"]][m] > 0]
         return statistics.median(rs) if rs else float("nan")
 
-    print(f"\nurbop run --sim{' --config ' + a.config if a.config else ''}, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
+    what = "--robot-ip (a virtual controller) --camera (a video)" if a.rig else "--sim"
+    print(f"\nurbop run {what}{' --config ' + a.config if a.config else ''}, {a.runs} runs of {a.duration:g} s per condition, alternating (medians of the per-run "
           f"p99s; in brackets the median over rounds of the ratio to the round's run without a page, target <= 1.10); "
           f"load average {min(loads):.1f}-{max(loads):.1f}:")
     print(f"  {'':30s}" + "".join(f" {CONDITIONS[k][0]:>24s}" for k in done))
@@ -316,6 +368,33 @@ def main() -> None:
         print(f"  {label:30s}" + "".join(f" {med[k][m]:>15.2f} ({ratio(k, m):4.2f}x)" for k in done))
     print(f"  {'the browser CPU (cores)':30s}" + "".join(
         f" {med[k]['browser_cores']:>24.2f}" if isinstance(CONDITIONS[k][1], tuple) else f" {'-':>24s}" for k in done))
+    # The p99 of one 8 s run rests on its 2-3 slowest of ~240 frames, so the per-round ratios
+    # scatter by +-30 %. Pooled: every frame (tick) of a condition's runs, one p99, and the ratio's
+    # 90 % interval from resampling the runs of each condition (2000 draws).
+    import random
+
+    def p99(xs: list[float]) -> float:
+        xs = sorted(xs)
+        return xs[min(len(xs) - 1, int(round(0.99 * (len(xs) - 1))))] if xs else float("nan")
+
+    rng = random.Random(1)
+    print("  pooled over the runs (p99 of every frame / tick of a condition; ratio to without a page, 90 % interval "
+          "from resampling runs):")
+    for m, label in (("frame_to_command_p99_ms", "frame-to-command p99 (ms)"), ("lateness_p99_ms", "streamer lateness p99 (ms)")):
+        base_runs = [r["samples"][m] for r in res["none"]]
+        base = p99([x for run in base_runs for x in run])
+        cells = []
+        for k in done:
+            runs = [r["samples"][m] for r in res[k]]
+            v = p99([x for run in runs for x in run])
+            if k == "none":
+                cells.append(f" {v:>15.2f}         ")
+                continue
+            draws = sorted(p99([x for run in rng.choices(runs, k=len(runs)) for x in run])
+                           / p99([x for run in rng.choices(base_runs, k=len(base_runs)) for x in run])
+                           for _ in range(2000))
+            cells.append(f" {v:>7.2f} ({v / base:4.2f}x, {draws[100]:4.2f}-{draws[1899]:4.2f})")
+        print(f"  {label:30s}" + "".join(cells))
     rt = {r["realtime"] for k in done for r in res[k]}
     print(f"  urbop's streamer thread / ur_rtde worker / the loop's frame-to-mailbox path / the virtual controller got: "
           f"{'; '.join(' / '.join(str(v) for v in r) for r in sorted(rt, key=str))} (the rest of the loop thread "
