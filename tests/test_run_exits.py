@@ -320,6 +320,36 @@ def test_a_signal_mid_frame_ends_the_run_at_the_frames_boundary(sig, reason):
     assert arm.stopped
 
 
+
+def test_a_signal_in_the_last_frame_is_not_lost_when_the_source_ends_too():
+    """SIGTERM noted while the source hands over its last frame: the run ended at the end of
+    the source, but it was terminated, and says so (a handler that only notes must not lose it)."""
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+
+    class Last:
+        n = 0
+
+        def read(self):
+            self.n += 1
+            if self.n == 12:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.02)            # the handler notes it here
+                return None                 # ... and the source ends
+            return src.read()
+
+        def close(self):
+            pass
+
+    rig.start()
+    try:
+        res = run_loop(cfg, source=Last(), arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=10.0)
+    finally:
+        rig.stop()
+    assert res.reason == "terminated" and res.frames == 11 and arm.stopped
+
+
 def test_sigusr1_prints_every_threads_stack_and_the_command_goes_on(tmp_path):
     """What a command that does not stop is doing, without a debugger: ``kill -USR1 PID``."""
     from urbop.sim.vurc.launcher import free_host

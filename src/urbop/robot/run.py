@@ -400,6 +400,11 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
         event("error", {"message": str(exc)})
     finally:
         raised.leave()
+        if signals.received is not None and result.reason in ("duration", "end of source"):
+            # A signal noted in the last frame, which ended for its own reason before the next
+            # check: the run was still stopped by the signal, and says so (exit 130 / 143).
+            result.reason = signals.reason
+            event(signals.reason, {})
         try:
             try:
                 # Every exit levels the plate first where the arm is reachable (the streamer
