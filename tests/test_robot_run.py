@@ -356,3 +356,35 @@ def test_signals_held_while_the_outputs_are_written_act_once_they_are():
                 pass
     finally:
         restore()
+
+
+def test_the_loop_hands_its_signals_over_to_the_outputs_hold_with_no_gap():
+    """A Ctrl-C that comes as the loop ends (here: at its last event) is held for the outputs,
+    never raised in between (a CI at load had one land after the loop's handlers were gone and
+    before the hold began: "urbop run: interrupted", the outputs unwritten)."""
+    import os
+    import signal
+
+    from urbop.robot.run import SignalsHeld
+
+    cfg = load_config(overrides=small_camera_overrides())
+    arm, geom, rig, src, cal, det = rig_setup(cfg)
+    held = SignalsHeld("t")
+
+    def on_event(kind, data):
+        if kind == "stopped":
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(20000):            # the handler runs in here
+                pass
+
+    rig.start()
+    try:
+        res = run_loop(cfg, source=src, arm=arm, geometry=geom, detector=det, calibration=cal,
+                       controller=make_controller(cfg), duration_s=0.5, on_event=on_event, outputs_held=held)
+    finally:
+        rig.stop()
+    assert res.reason == "duration" and arm.stopped
+    assert held.received == signal.SIGINT
+    with pytest.raises(KeyboardInterrupt):
+        held.release()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler    # the handler before the loop is back

@@ -213,7 +213,7 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> in
             result = run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
                               controller=controller, duration_s=args.duration, dry_run=args.dry_run,
                               on_frame=writers.frame, on_tick=writers.tick, status=status,
-                              on_step=writers.step, **_view_hooks(feed, writers))
+                              on_step=writers.step, outputs_held=OUTPUTS_HELD, **_view_hooks(feed, writers))
         except UrbopError as exc:
             _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
             raise
@@ -368,7 +368,7 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
                                   **_view_hooks(feed, writers),
                                   status=None if args.quiet else (_dry_status if args.dry_run else print_status),
                                   truth=lambda f: f.truth, stop_check=stop_check, on_started=rig.release,
-                                  on_step=writers.step)
+                                  on_step=writers.step, outputs_held=OUTPUTS_HELD)
             except UrbopError as exc:
                 _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
                 raise

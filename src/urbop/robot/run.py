@@ -136,6 +136,7 @@ class StopSignals:
     def __init__(self, raise_at_once: bool = False) -> None:
         self.received: int | None = None
         self.count = 0
+        self.replaced: dict[int, Any] | None = None     # the handlers install() replaced
         self.raise_at_once = raise_at_once
 
     @property
@@ -157,6 +158,7 @@ class StopSignals:
                 self.received = signum          # only noting: the first signal says why
 
         old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        self.replaced = old
 
         def restore() -> None:
             for sig, h in old.items():
@@ -192,7 +194,10 @@ class SignalsHeld:
         self.received: int | None = None
         self._restore: Callable[[], None] | None = None
 
-    def hold(self) -> None:
+    def hold(self, previous: dict[int, Any] | None = None) -> None:
+        """Hold from now on. ``previous``: the handlers to restore at release, when the ones in
+        place now are a loop's own (``StopSignals.replaced``): the loop hands over to the hold
+        with no moment between them in which a signal would act at once."""
         if self._restore is not None or threading.current_thread() is not threading.main_thread():
             return
 
@@ -206,6 +211,8 @@ class SignalsHeld:
             raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
 
         old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        if previous is not None:
+            old = dict(previous)
 
         def restore() -> None:
             for sig, h in old.items():
@@ -278,13 +285,16 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
              stop_check: Callable[[], str] | None = None,
              on_started: Callable[[], None] | None = None,
              on_step: Callable[[LoopStep], None] | None = None,
-             on_view: Callable[[LoopStep, Any, RunResult], None] | None = None) -> RunResult:
+             on_view: Callable[[LoopStep, Any, RunResult], None] | None = None,
+             outputs_held: "SignalsHeld | None" = None) -> RunResult:
     """Run until ``duration_s`` (None: until the source ends or Ctrl-C). See the module doc.
 
     ``on_step`` sees each processed frame as a :class:`~urbop.loop.step.LoopStep` (pixels,
     detection, the exact controller input and output, what went to the mailbox): the run
     record's hook. ``on_view`` sees the same step with the streamer's status and the loop's
-    counters (the live view's feed; absent, the loop does no work for a view)."""
+    counters (the live view's feed; absent, the loop does no work for a view).
+    ``outputs_held``: the loop's signal handlers give way to this hold as it ends (instead of
+    the ones it found), so a Ctrl-C after the loop waits for the caller's outputs."""
     result = RunResult()
     event = on_event or (lambda kind, data: None)
     limits = EnvelopeLimits.from_config(cfg.limits)
@@ -425,7 +435,10 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
                 if not result.reason:
                     result.reason = "interrupted"
         finally:
-            restore()
+            if outputs_held is not None and signals.replaced is not None:
+                outputs_held.hold(previous=signals.replaced)    # from the loop's handlers straight to the hold
+            else:
+                restore()
             gc.unfreeze()
         result.ended_s = time.monotonic()
         if streamer.error is not None and not result.error:
