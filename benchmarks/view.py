@@ -175,7 +175,7 @@ def read_view_url(p: subprocess.Popen) -> str:
 
 
 def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None,
-            rig: dict | None = None) -> dict:
+            rig: dict | None = None, extra_env: dict | None = None) -> dict:
     out = workdir / tag
     if rig is None:
         cmd = [sys.executable, "-m", "urbop", "run", "--sim"]
@@ -188,7 +188,7 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
         cmd += ["--config", config]
     if page is not None:
         cmd += ["--view", "0"]
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), **(extra_env or {}))
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     stats: dict = {}
@@ -273,7 +273,12 @@ CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
     "root": ("Chromium, root", (0, False)),
     "user": ("Chromium, as a user", (0, True)),
     "user-nice10": ("Chromium, user, nice 10", (10, True)),
+    # OpenCV's own worker threads run at normal priority while the loop's path is raised: the
+    # same two conditions with OpenCV on the calling thread only (compare them with each other)
+    "none-cv1": ("no page, OpenCV 1 thread", None),
+    "user-cv1": ("user, OpenCV 1 thread", (0, True)),
 }
+CONDITION_ENV = {"none-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}, "user-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}}
 
 
 def main() -> None:
@@ -321,7 +326,7 @@ def main() -> None:
             # condition is compared with the run without a page of the same round.
             for k in keys[run % len(keys):] + keys[:run % len(keys)]:
                 name, pg = CONDITIONS[k][0], pages[k]
-                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config, rig)
+                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config, rig, CONDITION_ENV.get(k))
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)
