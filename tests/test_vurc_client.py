@@ -441,7 +441,7 @@ def test_a_twin_starved_of_cpu_does_not_blame_the_client_for_its_own_stall(vurc,
         stop.set()
         kicker.join(2.0)
     log = [t for _, t in vurc.faults.log()[n0:]]
-    assert any("woke" in t and "late (the twin starved of CPU)" in t for t in log), log
+    assert any("woke" in t and "late (the twin starved of CPU" in t for t in log), log
     assert not any("watchdog" in t for t in log), log
     wait_for(lambda: not c.isProgramRunning(), timeout=2.0, what="the watchdog to stop the program")
 

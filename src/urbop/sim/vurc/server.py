@@ -41,7 +41,8 @@ RTDE_SNDBUF = 256 * 1024
 # A late wake-up runs the missed cycles, at most this many (0.5 s); beyond that the missed
 # cycles are dropped and the controller's timestamp falls behind the wall clock by as much.
 MAX_CATCH_UP_CYCLES = 250
-STARVED_LOG_S = 0.1     # a cycle loop this late says so in the controller log
+STARVED_LOG_S = 0.1     # a cycle loop this late says so in the controller log ...
+STARVED_LOG_EVERY_S = 2.0   # ... at most once in this long (the log keeps its last 400 lines)
 # A program received on a script port starts this long after its last line arrived (a real
 # controller compiles it first and takes longer; see Server.queue_program).
 PROGRAM_START_S = 0.02
@@ -448,6 +449,8 @@ class Server:
         self.listeners: list[socket.socket] = []
         self.running = False
         self.stall_until = 0.0
+        self._starved_logged = -math.inf
+        self._starved_unlogged = 0
         self._ids = 0
         self.out = out
         self.setups: list[dict] = []
@@ -581,7 +584,13 @@ class Server:
             if late > STARVED_LOG_S:
                 # Said in the controller log, so a failure under load tells whose stall it was
                 # (a real controller runs on its own real-time machine and never says this).
-                ctrl.log_text(f"vurc: its cycle loop woke {late:.3f} s late (the twin starved of CPU)")
+                if now - self._starved_logged >= STARVED_LOG_EVERY_S:
+                    more = (f"; {self._starved_unlogged} more such since the last said"
+                            if self._starved_unlogged else "")
+                    ctrl.log_text(f"vurc: its cycle loop woke {late:.3f} s late (the twin starved of CPU{more})")
+                    self._starved_logged, self._starved_unlogged = now, 0
+                else:
+                    self._starved_unlogged += 1
             if due > 1:
                 counters["overruns"] += due - 1
             n = min(due, MAX_CATCH_UP_CYCLES)
