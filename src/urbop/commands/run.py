@@ -55,26 +55,24 @@ OUTPUTS = ("summary.json", "trajectory.csv", "ticks.csv", "events.jsonl", "traje
            "controller_log.txt")
 
 
-class _Held:
+_OUTPUTS_HELD = None
+
+
+def _outputs_held():
     """The command's :class:`~urbop.robot.run.SignalsHeld`, made on first use (robot.run is
     not imported for ``urbop --help``)."""
-    _held = None
-
-    def __getattr__(self, name):
-        if _Held._held is None:
-            from urbop.robot.run import SignalsHeld
-            _Held._held = SignalsHeld("urbop run")
-        return getattr(_Held._held, name)
-
-
-OUTPUTS_HELD = _Held()
+    global _OUTPUTS_HELD
+    if _OUTPUTS_HELD is None:
+        from urbop.robot.run import SignalsHeld
+        _OUTPUTS_HELD = SignalsHeld("urbop run")
+    return _OUTPUTS_HELD
 
 
 def run(args: argparse.Namespace) -> int:
     """SIGTERM is an exception for the whole command, not only inside the loop: one that comes
     while connecting still runs every ``finally`` (the arm disconnected, its program stopped)
     and ends in one line with exit 143, never a silent death. Once the loop has ended, a
-    Ctrl-C or SIGTERM waits until the outputs are written (``OUTPUTS_HELD``; a second one
+    Ctrl-C or SIGTERM waits until the outputs are written (:func:`_outputs_held`; a second one
     abandons them)."""
     from urbop.robot.run import Terminated, install_sigterm
 
@@ -83,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             return _run(args)
         finally:
-            OUTPUTS_HELD.release()       # a signal held while the outputs were written acts now
+            _outputs_held().release()       # a signal held while the outputs were written acts now
     except Terminated:
         sys.stderr.write("urbop run: terminated (SIGTERM) before the loop ran or after it ended\n")
         return 143
@@ -213,12 +211,12 @@ def _run_live(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> in
             result = run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
                               controller=controller, duration_s=args.duration, dry_run=args.dry_run,
                               on_frame=writers.frame, on_tick=writers.tick, status=status,
-                              on_step=writers.step, outputs_held=OUTPUTS_HELD, **_view_hooks(feed, writers))
+                              on_step=writers.step, outputs_held=_outputs_held(), **_view_hooks(feed, writers))
         except UrbopError as exc:
             _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
             raise
         finally:
-            OUTPUTS_HELD.hold()              # the loop is over: the outputs are finished first
+            _outputs_held().hold()              # the loop is over: the outputs are finished first
             writers.close(result)
     finally:
         source.close()
@@ -368,12 +366,12 @@ def _run_sim(cfg: Config, args: argparse.Namespace, out: Path, feed=None) -> int
                                   **_view_hooks(feed, writers),
                                   status=None if args.quiet else (_dry_status if args.dry_run else print_status),
                                   truth=lambda f: f.truth, stop_check=stop_check, on_started=rig.release,
-                                  on_step=writers.step, outputs_held=OUTPUTS_HELD)
+                                  on_step=writers.step, outputs_held=_outputs_held())
             except UrbopError as exc:
                 _write_failure_summary(out, exc)     # (e.g. the controller went away during the pre-flight checks)
                 raise
             finally:
-                OUTPUTS_HELD.hold()          # the loop is over: the outputs are finished first
+                _outputs_held().hold()          # the loop is over: the outputs are finished first
                 writers.close(result)
         finally:
             if rig is not None:

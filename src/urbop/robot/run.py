@@ -135,7 +135,6 @@ class StopSignals:
 
     def __init__(self, raise_at_once: bool = False) -> None:
         self.received: int | None = None
-        self.count = 0
         self.replaced: dict[int, Any] | None = None     # the handlers install() replaced
         self.raise_at_once = raise_at_once
 
@@ -150,7 +149,6 @@ class StopSignals:
             return lambda: None
 
         def handler(signum, frame):  # noqa: ARG001
-            self.count += 1
             if self.raise_at_once:
                 self.received = signum
                 self.check()
@@ -210,9 +208,8 @@ class SignalsHeld:
             self.release(deliver=False)
             raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
 
-        old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-        if previous is not None:
-            old = dict(previous)
+        replaced = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        old = dict(previous) if previous is not None else replaced
 
         def restore() -> None:
             for sig, h in old.items():

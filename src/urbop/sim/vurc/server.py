@@ -570,15 +570,15 @@ class Server:
             now = monotonic()
             if now < next_tick:
                 continue
-            if now - next_tick > dt:
+            late = now - next_tick
+            if late > dt:
                 # Woken late (starved of CPU, or stopped): what arrived meanwhile is read before
                 # the missed cycles run, as a real controller, never starved, would have had it
                 # in time (else a watchdog kicked on time looks stale in those cycles).
                 self._handle(select(0))
             if self.ctrl.starting:
                 self.start_due_programs(now)
-            due = int((now - next_tick) / dt) + 1
-            late = now - next_tick
+            due = int(late / dt) + 1
             if late > counters["max_cycle_lateness_s"]:
                 counters["max_cycle_lateness_s"] = late
             if late > STARVED_LOG_S:
