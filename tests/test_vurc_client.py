@@ -610,7 +610,11 @@ def test_reconnect_after_dropped_connections():
             res = subprocess.run([sys.executable, "-c", DROP_CLIENT, v.host, str(v.fault_port)],
                                  capture_output=True, text=True, timeout=60, env=env)
         assert res.returncode == 0, res.stderr[-2000:]
-        out = json.loads(res.stdout.strip().splitlines()[-1])
+        # ur_rtde's own reconnecting thread prints to stdout ("Reconnecting..."), at load once
+        # after the client's result line: the result is the last line that is a JSON object.
+        results = [line for line in res.stdout.splitlines() if line.startswith("{")]
+        assert results, res.stdout[-2000:]
+        out = json.loads(results[-1])
         assert out["dropped"] >= 4
         assert out["receive_saw_drop"] and out["receive_reconnected"] and out["same_pose"] == 0.0
         assert out["control_reuploaded"]          # the control interface came back by itself
