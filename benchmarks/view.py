@@ -175,7 +175,7 @@ def read_view_url(p: subprocess.Popen) -> str:
 
 
 def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = None, config: str | None = None,
-            rig: dict | None = None, extra_env: dict | None = None) -> dict:
+            rig: dict | None = None, extra_env: dict | None = None, hog: str | None = None) -> dict:
     out = workdir / tag
     if rig is None:
         cmd = [sys.executable, "-m", "urbop", "run", "--sim"]
@@ -189,6 +189,7 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     if page is not None:
         cmd += ["--view", "0"]
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), **(extra_env or {}))
+    hog_p = subprocess.Popen([sys.executable, "-c", HOG_CODE[hog]]) if hog else None
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     stats: dict = {}
@@ -216,6 +217,9 @@ def one_run(duration: float, workdir: Path, tag: str, page, udd: str | None = No
     browser1 = browser_cpu_s(udd) if udd is not None else {}
     browser_s = sum(c - browser0.get(pid, 0.0) for pid, c in browser1.items())
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if hog_p is not None:                  # after urbop's CPU is read: the hog's is not urbop's
+        hog_p.kill()
+        hog_p.wait()
     if page is not None:
         th.join(2)
         stats["page_frames_drawn"] = page.evaluate("window.urbopView ? window.urbopView.framesShown : 0") - shown0
@@ -277,8 +281,27 @@ CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
     # same two conditions with OpenCV on the calling thread only (compare them with each other)
     "none-cv1": ("no page, OpenCV 1 thread", None),
     "user-cv1": ("user, OpenCV 1 thread", (0, True)),
+    # The view's server in a thread of the loop's process (as before it had a process of its
+    # own): its work then runs under the loop's interpreter lock
+    "socket-thread": ("socket client, server in the loop's process", "socket"),
+    "user-thread": ("Chromium as a user, server in the loop's process", (0, True)),
 }
-CONDITION_ENV = {"none-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}, "user-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}}
+# No page: a program beside the run that takes about as much CPU as the browser does (0.25 of a
+# core, 10 ms of every 40), streaming through memory (a 64 MB copy: what a browser's decoding and
+# drawing share with a 1080p detection) or computing in its registers (the caches left alone).
+# If the first costs the loop what a browser costs and the second does not, the browser's cost is
+# the memory both share, which no scheduling within urbop governs.
+CONDITIONS.update({"memhog": ("no page, a memory-streaming program 0.25 cores", None),
+                   "cpuhog": ("no page, a computing program 0.25 cores", None)})
+HOG_CODE = {
+    "memhog": "import time, numpy as np\na = np.ones(8 << 20); b = np.empty_like(a)\n"
+              "while True:\n t = time.perf_counter()\n while time.perf_counter() - t < 0.010: np.copyto(b, a)\n"
+              " time.sleep(0.030)\n",
+    "cpuhog": "import time\nwhile True:\n t = time.perf_counter()\n while time.perf_counter() - t < 0.010: pass\n"
+              " time.sleep(0.030)\n",
+}
+CONDITION_ENV = {"none-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}, "user-cv1": {"OPENCV_FOR_THREADS_NUM": "1"},
+                 "socket-thread": {"URBOP_VIEW_IN_THREAD": "1"}, "user-thread": {"URBOP_VIEW_IN_THREAD": "1"}}
 
 
 def main() -> None:
@@ -326,7 +349,8 @@ def main() -> None:
             # condition is compared with the run without a page of the same round.
             for k in keys[run % len(keys):] + keys[:run % len(keys)]:
                 name, pg = CONDITIONS[k][0], pages[k]
-                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config, rig, CONDITION_ENV.get(k))
+                r = one_run(a.duration, Path(tmp), f"{k}-{run}", pg, udds.get(k), a.config, rig, CONDITION_ENV.get(k),
+                            k if k in HOG_CODE else None)
                 if "failed" in r:
                     failed.setdefault(name, []).append(r["failed"])
                     print(f"  run {run + 1} {name:24s}: FAILED ({r['failed']}); left out of the medians", flush=True)

@@ -75,12 +75,12 @@ def _get(url: str, method: str = "GET", headers: dict | None = None) -> tuple[in
 
 def test_the_server_serves_the_page_from_the_package_and_only_stop_acts():
     pytest.importorskip("aiohttp")
-    from urbop.view.server import ViewServer
+    from urbop.view.server import make_view_server
 
     feed = ViewFeed("run", {"title": "t"})
     pressed = threading.Event()
     feed.allow_stop(pressed.set)
-    server = ViewServer(feed, "127.0.0.1", 0)
+    server = make_view_server(feed, "127.0.0.1", 0)
     url = server.start()
     try:
         assert re.fullmatch(r"http://127\.0\.0\.1:\d+/", url) and server.port != 0
@@ -111,10 +111,10 @@ def test_a_frame_reaches_a_websocket_client_downscaled_and_only_after_the_previo
 
     import cv2
 
-    from urbop.view.server import ViewServer
+    from urbop.view.server import make_view_server
 
     feed = ViewFeed("run")
-    server = ViewServer(feed, "127.0.0.1", 0)
+    server = make_view_server(feed, "127.0.0.1", 0)
     url = server.start()
     feed.frame(np.zeros((1080, 1920, 3), np.uint8), time.monotonic(), {"found": False, "reason": "no blob"})
 
@@ -148,6 +148,99 @@ def test_a_frame_reaches_a_websocket_client_downscaled_and_only_after_the_previo
     assert img.shape == (360, 640, 3)
     assert header["width_px"] == 1920 and header["overlay"] == {"found": False, "reason": "no blob"}
     assert server.stats()["page_latency_ms"]["n"] == 1
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:                                   # a zombie (ended, not yet reaped) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def test_the_page_is_served_by_a_process_of_its_own_that_a_ctrl_c_does_not_end():
+    """Nothing of the page's work runs in the loop's process (only the bridge thread); a SIGINT
+    that reaches the view's process (Ctrl-C goes to the whole process group) leaves it serving,
+    and the parent's STOP path still answers through it."""
+    pytest.importorskip("aiohttp")
+    from urbop.view.server import make_view_server
+
+    feed = ViewFeed("run", {"title": "t"})
+    pressed = threading.Event()
+    feed.allow_stop(pressed.set)
+    server = make_view_server(feed, "127.0.0.1", 0)
+    url = server.start()
+    try:
+        assert server.pid is not None and server.pid != os.getpid() and _alive(server.pid)
+        names = {t.name for t in threading.enumerate()}
+        assert "urbop-view-bridge" in names and "urbop-view" not in names
+        os.kill(server.pid, signal.SIGINT)
+        time.sleep(0.3)
+        assert _alive(server.pid) and _get(url)[0] == 200
+        status, body = _get(url + "stop", "POST", {"X-Urbop-Stop": "1"})
+        assert status == 200 and json.loads(body)["result"] == "stopping" and pressed.is_set()
+        feed.finish("stopped", True)
+        for k in range(40):                  # the outcome reaches the view's process within ~0.1 s
+            if json.loads(_get(url + "stop", "POST", {"X-Urbop-Stop": "1"})[1])["result"] == "ended":
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("the view's process never learnt that the run had ended")
+    finally:
+        server.close(linger_s=0)
+    assert not _alive(server.pid)
+
+
+def test_a_view_process_that_dies_leaves_the_loop_publishing_and_says_so(capfd):
+    pytest.importorskip("aiohttp")
+    from urbop.view.server import make_view_server
+
+    feed = ViewFeed("run")
+    server = make_view_server(feed, "127.0.0.1", 0)
+    server.start()
+    os.kill(server.pid, signal.SIGKILL)
+    t_end = time.monotonic() + 10
+    while server.ended_early is None and time.monotonic() < t_end:
+        feed.frame(np.zeros((48, 64, 3), np.uint8), time.monotonic(), {})      # the loop goes on
+        feed.sample(0.0, (0.0, 0.0), (0.0, 0.0), None, "track")
+        time.sleep(0.02)
+    assert server.ended_early == "exit -9"
+    assert "the live view's server process ended (exit -9); the run goes on without it" in capfd.readouterr().err
+    feed.frame(np.zeros((48, 64, 3), np.uint8), time.monotonic(), {})
+    server.close(linger_s=0)                  # no hang, no error
+
+
+def test_the_view_process_ends_when_the_process_that_started_it_is_killed(tmp_path):
+    """However the loop's process goes (SIGKILL here: no close, no finally), its view's
+    process sees its pipe end and goes too: nothing is left serving the port."""
+    pytest.importorskip("aiohttp")
+    code = ("import os, sys, time\n"
+            "from urbop.view.feed import ViewFeed\n"
+            "from urbop.view.server import make_view_server\n"
+            "s = make_view_server(ViewFeed('run'), '127.0.0.1', 0)\n"
+            "s.start()\n"
+            "print(s.pid, s.port, flush=True)\n"
+            "time.sleep(60)\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(SRC)))
+    try:
+        line = p.stdout.readline()
+        pid, port = (int(v) for v in line.split())
+        assert _alive(pid)
+        p.kill()
+        p.wait(10)
+        t_end = time.monotonic() + 10
+        while _alive(pid) and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert not _alive(pid), "the view's process outlived the process that started it"
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+    finally:
+        p.kill()
+        p.wait(10)
 
 
 # -- the command line -------------------------------------------------------------------------

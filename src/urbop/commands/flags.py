@@ -148,9 +148,9 @@ def start_view(args: argparse.Namespace, kind: str, meta: dict[str, Any], *, com
             raise ConfigError("--view-host sets where --view serves: add --view [PORT], or drop --view-host")
         return None, None
     from urbop.view.feed import ViewFeed
-    from urbop.view.server import ViewServer, check_view_host
+    from urbop.view.server import check_view_host, make_view_server
 
-    server = ViewServer(ViewFeed(kind, meta), check_view_host(host) if host is not None else "127.0.0.1", view)
+    server = make_view_server(ViewFeed(kind, meta), check_view_host(host) if host is not None else "127.0.0.1", view)
     if can_stop:
         server.feed.allow_stop(_interrupt_main)
     url = server.start()

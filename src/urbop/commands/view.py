@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from urbop.record.reader import open_record, record_config
     from urbop.view.feed import ViewFeed
-    from urbop.view.server import ViewServer, check_view_host
+    from urbop.view.server import check_view_host, make_view_server
 
     host = check_view_host(args.host, flag="--host")
     rec = open_record(args.record)             # a damaged record is one line, as replay says it
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
                                "setpoint_mm": list(cfg.control.setpoint_mm), "max_tilt_deg": cfg.limits.max_tilt_deg,
                                "controller": cfg.control.controller,
                                "actuator": f"{cfg.actuator.mode}"})
-    server = ViewServer(feed, host, args.port)
+    server = make_view_server(feed, host, args.port)
     url = server.start()
     print(f"urbop view: {rec.path} at {url} ({len(rec.frames)} frames at {args.speed:g} x real time; "
           + ("--once: ends after one playback)" if args.once else "Ctrl-C quits)"))

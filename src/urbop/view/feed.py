@@ -32,6 +32,16 @@ def _num(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
+class Prescaled:
+    """A frame already downscaled for the page (in the view's own process), with the camera
+    frame's full size, which the detection's pixel numbers refer to."""
+
+    __slots__ = ("array", "full_w", "full_h", "scale")
+
+    def __init__(self, array: Any, full_w: int, full_h: int, scale: float) -> None:
+        self.array, self.full_w, self.full_h, self.scale = array, int(full_w), int(full_h), float(scale)
+
+
 class ViewFeed:
     """Latest-value publisher (thread-safe; writers never block on readers).
 
@@ -58,6 +68,8 @@ class ViewFeed:
         self.stop_requested_s: float | None = None
         # Told of each new frame (the server: a non-blocking wake-up of its event loop).
         self._listener: Callable[[], None] | None = None
+        # A mirror (urbop.view.proc): whether the mirrored feed's page can stop it.
+        self.mirrored_can_stop: bool | None = None
 
     def listen(self, listener: Callable[[], None] | None) -> None:
         """``listener()`` is called, without the lock, after each new frame; it must not block."""
@@ -161,7 +173,47 @@ class ViewFeed:
                 "sweep": sweep, "sweep_n": sweep_n + len(sweep), "sweep_info": sweep_info,
                 "state": {k: (v if isinstance(v, (str, bool)) or v is None else _num(v)) for k, v in state.items()},
                 "outcome": outcome, "stop_requested": stop_s is not None,
-                "can_stop": self._stop_action is not None}
+                "can_stop": (self._stop_action is not None if self.mirrored_can_stop is None
+                             else self.mirrored_can_stop)}
+
+    # -- the mirror in the view's own process (urbop.view.proc) ---------------------------------
+    def news_since(self, sample_seq: int, event_seq: int, sweep_n: int) -> dict[str, Any]:
+        """What a mirror that has seen up to these counters lacks, raw (picklable, no JSON
+        conversion: that is the mirror's server's work, in its own process)."""
+        with self._lock:
+            n_new = min(len(self._samples), self._sample_seq - sample_seq)
+            samples = list(islice(reversed(self._samples), n_new))[::-1] if n_new > 0 else []
+            n_ev = min(len(self._events), self._event_seq - event_seq)
+            events = list(islice(reversed(self._events), n_ev))[::-1] if n_ev > 0 else []
+            return {"samples": samples, "sample_seq": self._sample_seq, "events": events,
+                    "event_seq": self._event_seq, "sweep": self._sweep[sweep_n:], "sweep_n": len(self._sweep),
+                    "sweep_info": self._sweep_info, "state": self._state, "outcome": self.outcome,
+                    "stop_requested_s": self.stop_requested_s, "can_stop": self._stop_action is not None,
+                    "frames_published": self.frames_published, "frame_seq": self._frame_seq}
+
+    def absorb(self, news: Mapping[str, Any]) -> None:
+        """Apply :meth:`news_since` of the feed this one mirrors (its sequence numbers kept)."""
+        with self._lock:
+            self._samples.extend(news["samples"])
+            self._sample_seq = news["sample_seq"]
+            self._events.extend(news["events"])
+            self._event_seq = news["event_seq"]
+            self._sweep.extend(news["sweep"])
+            self._sweep_info = news["sweep_info"]
+            self._state = news["state"]
+            self.outcome = news["outcome"]
+            self.stop_requested_s = news["stop_requested_s"]
+            self.frames_published = news["frames_published"]
+            self.mirrored_can_stop = bool(news["can_stop"])
+
+    def mirror_frame(self, seq: int, image: Any, capture_s: float, overlay: Mapping[str, Any]) -> None:
+        """A frame of the mirrored feed, under its own number (``image``: already downscaled,
+        a :class:`Prescaled`)."""
+        with self._lock:
+            self._frame_seq = seq
+            self._frame = (seq, image, capture_s, dict(overlay))
+        if self._listener is not None:
+            self._listener()
 
     # -- adapters for the loops' own hooks -------------------------------------------------------
     def loop_step(self, step: Any, status: Any, result: Any) -> None:

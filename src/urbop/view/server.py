@@ -1,12 +1,14 @@
-"""The live view's HTTP server: aiohttp on a loopback address, in a thread of its own.
+"""The live view's HTTP server: aiohttp on a loopback address.
 
-It serves the page (``static/``, shipped with the package), a WebSocket ``/ws`` that pushes
-the feed's news about 10 times a second and the newest camera frame as a downscaled JPEG
-whenever the page has acknowledged the previous one (so a slow page gets fewer frames, never a
-queue), ``/stats.json`` (what was sent, dropped, and the page latency), and ``POST /stop``, the
-only request that changes anything: it ends the run through the same path as Ctrl-C. Frames
-are encoded here, in the server's thread, and only when a page wants one: the loop that
-publishes them does no work for the page.
+:class:`PageServer` serves the page (``static/``, shipped with the package), a WebSocket
+``/ws`` that pushes the feed's news about 10 times a second and the newest camera frame as a
+downscaled JPEG whenever the page has acknowledged the previous one (so a slow page gets fewer
+frames, never a queue), ``/stats.json`` (what was sent, dropped, and the page latency), and
+``POST /stop``, the only request that changes anything: it ends the run through the same path
+as Ctrl-C. It runs in a thread of its own, and :func:`make_view_server` puts it in a process of
+its own (:mod:`urbop.view.proc`), so that nothing of the page's work runs under the loop's
+interpreter lock; ``URBOP_VIEW_IN_THREAD=1`` keeps it in the loop's process (for the benchmark's
+comparison, ``benchmarks/view.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import errno
 import ipaddress
 import json
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -25,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from urbop.errors import ConfigError
-from urbop.view.feed import ViewFeed
+from urbop.view.feed import Prescaled, ViewFeed
 
 FRAME_MAX_WIDTH_PX = 640      # the page's picture (downscaled from the camera's)
 # 10 frames and 10 updates a second (the issue allows up to 15 fps): the browser's decoding and
@@ -68,14 +71,34 @@ def _static(name: str) -> bytes:
     return resources.files("urbop.view").joinpath("static", name).read_bytes()
 
 
-class ViewServer:
-    """``start()`` binds (or raises :class:`ConfigError` in one line) and returns the URL;
-    ``close()`` lets connected pages see the outcome, then stops the server and its thread."""
+def make_view_server(feed: ViewFeed, host: str = "127.0.0.1", port: int = 0):
+    """The live view's server for ``feed``: in a process of its own (:class:`urbop.view.proc.ViewProcess`),
+    or with ``URBOP_VIEW_IN_THREAD=1`` a :class:`PageServer` thread in this one. Both have
+    ``start()`` (the URL, or :class:`ConfigError` in one line), ``close(linger_s)``, ``stats()``,
+    ``feed``, ``host``, ``port`` and ``url``."""
+    if os.environ.get("URBOP_VIEW_IN_THREAD", "") == "1":
+        return PageServer(feed, host, port)
+    from urbop.view.proc import ViewProcess
 
-    def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0) -> None:
+    return ViewProcess(feed, host, port)
+
+
+class PageServer:
+    """``start()`` binds (or raises :class:`ConfigError` in one line) and returns the URL;
+    ``close()`` lets connected pages see the outcome, then stops the server and its thread.
+
+    ``request_stop``: what STOP does (default ``feed.request_stop``; it may block briefly: it
+    runs off the event loop); ``want_frame(seq)``: told, without blocking, that a page is ready
+    for a frame newer than ``seq`` and has the newest one (the view's own process asks the loop's
+    process for the next frame so; in the loop's process, None: the feed has every frame)."""
+
+    def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0, *,
+                 request_stop: Any = None, want_frame: Any = None) -> None:
         self.feed = feed
         self.host = host
         self.port = port
+        self._request_stop = request_stop or feed.request_stop
+        self._want_frame = want_frame
         self.url = ""
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -219,7 +242,7 @@ class ViewServer:
         from aiohttp import web
         if request.headers.get("X-Urbop-Stop") != "1":
             return web.json_response({"result": "refused: not sent by the view page"}, status=403)
-        result = self.feed.request_stop()
+        result = await asyncio.get_running_loop().run_in_executor(None, self._request_stop)
         return web.json_response({"result": result}, status=200 if result in ("stopping", "already stopping") else 409)
 
     async def _ws(self, request):
@@ -264,13 +287,19 @@ class ViewServer:
                 # second); the other news UPDATE_HZ times a second.
                 now = time.monotonic()
                 latest = self.feed.latest_frame()
-                ready = (latest is not None and latest[0] != client["sent_seq"]
-                         and (client["acked"] or now - client["sent_at"] > ACK_TIMEOUT_S))
+                can_take = client["acked"] or now - client["sent_at"] > ACK_TIMEOUT_S
+                ready = latest is not None and latest[0] != client["sent_seq"] and can_take
                 frame_at = client["sent_at"] + min_frame_gap
+                # In the view's own process, the next frame is asked for only when the page could
+                # be sent it at once, so that it is the newest when it goes (not one that waited
+                # here for the page's frame gap).
+                asks = self._want_frame is not None and can_take and not ready
+                if asks and now >= frame_at:
+                    self._want_frame(latest[0] if latest is not None else 0)
                 send_frame = ready and now >= frame_at
                 if not send_frame and now < next_update:
                     wake.clear()
-                    deadline = min(next_update, frame_at) if ready else next_update
+                    deadline = min(next_update, frame_at) if ready or (asks and now < frame_at) else next_update
                     try:
                         await asyncio.wait_for(wake.wait(), max(0.0, deadline - now))
                     except asyncio.TimeoutError:
@@ -316,14 +345,11 @@ class ViewServer:
         import cv2
 
         t0 = time.perf_counter()
-        h, w = image.shape[:2]
-        scale = min(1.0, FRAME_MAX_WIDTH_PX / float(w))
-        # INTER_LINEAR: 0.4 ms for 1080p -> 640x360 here, against 2.7 ms for INTER_AREA; a preview
-        # (the detection is drawn by the page from the full-resolution numbers) does not need more.
-        small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
-                           interpolation=cv2.INTER_LINEAR) if scale < 1.0 else image
-        if small.dtype != np.uint8:
-            small = np.clip(small, 0, 255).astype(np.uint8)
+        if isinstance(image, Prescaled):                  # downscaled in the loop's process
+            small, w, h, scale = image.array, image.full_w, image.full_h, image.scale
+        else:
+            h, w = image.shape[:2]
+            small, scale = downscale(image)
         ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         self.encode_s.append(time.perf_counter() - t0)
         info = {"width_px": int(w), "height_px": int(h), "scale": scale,
@@ -344,6 +370,33 @@ class ViewServer:
                 "pages_seen": self.pages_seen, "pages_open": len(self._clients),
                 "page_latency_ms": {"n": len(lat), "median": pct(lat, 0.5), "p99": pct(lat, 0.99)},
                 "encode_ms": {"n": len(enc), "median": pct(enc, 0.5), "p99": pct(enc, 0.99)}}
+
+
+def preview_size(w: int, h: int) -> tuple[int, int, float]:
+    """The page's picture size for a ``w`` x ``h`` frame, and the scale (at most
+    FRAME_MAX_WIDTH_PX wide and high; never enlarged)."""
+    scale = min(1.0, FRAME_MAX_WIDTH_PX / float(w), FRAME_MAX_WIDTH_PX / float(h))
+    return (max(1, round(w * scale)), max(1, round(h * scale)), scale) if scale < 1.0 else (w, h, 1.0)
+
+
+def downscale(image: Any, out: Any = None) -> tuple[Any, float]:
+    """``image`` at the page's size, as uint8 (into ``out`` when given, of that shape)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    tw, th, scale = preview_size(w, h)
+    if image.dtype != np.uint8:
+        image = np.clip(image, 0, 255).astype(np.uint8)
+    if scale < 1.0:
+        # INTER_LINEAR: 0.4 ms for 1080p -> 640x360 here, against 2.7 ms for INTER_AREA; a preview
+        # (the detection is drawn by the page from the full-resolution numbers) does not need more.
+        small = cv2.resize(image, (tw, th), dst=out, interpolation=cv2.INTER_LINEAR)
+    elif out is not None:
+        out[...] = image
+        small = out
+    else:
+        small = image
+    return small, scale
 
 
 def _json_default(o: Any) -> Any:
