@@ -291,6 +291,11 @@ CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
 # drawing share with a 1080p detection) or computing in its registers (the caches left alone).
 # If the first costs the loop what a browser costs and the second does not, the browser's cost is
 # the memory both share, which no scheduling within urbop governs.
+# The view's bridge thread (in the loop's process) at normal scheduling instead of SCHED_FIFO 1.
+CONDITIONS.update({"socket-bnormal": ("socket client, bridge at normal scheduling", "socket"),
+                   "user-bnormal": ("Chromium as a user, bridge at normal scheduling", (0, True))})
+CONDITION_ENV_EXP = {"socket-bnormal": {"URBOP_VIEW_BRIDGE_RT_PRIORITY": "0"},
+                     "user-bnormal": {"URBOP_VIEW_BRIDGE_RT_PRIORITY": "0"}}
 CONDITIONS.update({"memhog": ("no page, a memory-streaming program 0.25 cores", None),
                    "cpuhog": ("no page, a computing program 0.25 cores", None)})
 HOG_CODE = {
@@ -301,7 +306,8 @@ HOG_CODE = {
               " time.sleep(0.030)\n",
 }
 CONDITION_ENV = {"none-cv1": {"OPENCV_FOR_THREADS_NUM": "1"}, "user-cv1": {"OPENCV_FOR_THREADS_NUM": "1"},
-                 "socket-thread": {"URBOP_VIEW_IN_THREAD": "1"}, "user-thread": {"URBOP_VIEW_IN_THREAD": "1"}}
+                 "socket-thread": {"URBOP_VIEW_IN_THREAD": "1"}, "user-thread": {"URBOP_VIEW_IN_THREAD": "1"},
+                 **CONDITION_ENV_EXP}
 
 
 def main() -> None:
@@ -361,7 +367,7 @@ def main() -> None:
                 lat = (v.get("page_latency_ms") or {})
                 nices = v.get("chromium_nices")
                 print(f"  run {run + 1} {name:24s}: frame-to-command p99 {r['frame_to_command_p99_ms']:5.1f} ms, "
-                      f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}, urbop "
+                      f"lateness p99 {r['lateness_p99_ms']:5.2f} ms, overruns {r['overruns']}, frames {r['frames']}, urbop "
                       f"{r['urbop_cores']:.2f} cores" + (f", browser {r['browser_cores']:.2f} cores"
                                                          if k in udds else "")
                       + f", load {r['load']:.1f}"

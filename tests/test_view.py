@@ -175,8 +175,16 @@ def test_the_page_is_served_by_a_process_of_its_own_that_a_ctrl_c_does_not_end()
     url = server.start()
     try:
         assert server.pid is not None and server.pid != os.getpid() and _alive(server.pid)
-        names = {t.name for t in threading.enumerate()}
+        names = {t.name: t for t in threading.enumerate()}
         assert "urbop-view-bridge" in names and "urbop-view" not in names
+        # The bridge runs SCHED_FIFO 1 where permitted (never preempted by a browser while it
+        # holds the interpreter lock), else at normal scheduling, and says which.
+        got = server.stats()["bridge_scheduling"]
+        policy = os.sched_getscheduler(names["urbop-view-bridge"].native_id)
+        if got == "SCHED_FIFO 1":
+            assert policy == os.SCHED_FIFO and os.sched_getparam(names["urbop-view-bridge"].native_id).sched_priority == 1
+        else:
+            assert got.startswith("not granted") and policy == os.SCHED_OTHER, got
         os.kill(server.pid, signal.SIGINT)
         time.sleep(0.3)
         assert _alive(server.pid) and _get(url)[0] == 200

@@ -37,6 +37,7 @@ from urbop.errors import ConfigError
 from urbop.view.feed import Prescaled, ViewFeed
 
 NEWS_HZ = 10.0                # the page's updates are 10 Hz (server.UPDATE_HZ)
+BRIDGE_RT_PRIORITY = 1        # the bridge thread's SCHED_FIFO priority (0: normal scheduling)
 START_TIMEOUT_S = 30.0        # the child imports aiohttp, numpy and OpenCV: slow on a loaded machine
 REPLY_TIMEOUT_S = 5.0
 _LEN = struct.Struct("<I")
@@ -122,10 +123,13 @@ class ViewProcess:
     lets connected pages see the outcome, then ends the child; ``stats()`` is the child's
     figures (the last ones it sent, once it has ended)."""
 
-    def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, feed: ViewFeed, host: str = "127.0.0.1", port: int = 0,
+                 bridge_rt_priority: int = BRIDGE_RT_PRIORITY) -> None:
         self.feed = feed
         self.host = host
         self.port = port
+        self.bridge_rt_priority = int(bridge_rt_priority)
+        self.bridge_scheduling = "not started"
         self.url = ""
         self.pid: int | None = None
         self._proc: subprocess.Popen | None = None
@@ -241,7 +245,7 @@ class ViewProcess:
             self._stats_got.clear()
             if self._link.send(("stats?",)):
                 self._stats_got.wait(REPLY_TIMEOUT_S)
-        return dict(self._stats, frames_shipped=self.frames_shipped)
+        return dict(self._stats, frames_shipped=self.frames_shipped, bridge_scheduling=self.bridge_scheduling)
 
     # -- the bridge (a thread of the loop's process, at normal scheduling) ----------------------
     def _on_frame(self) -> None:
@@ -257,9 +261,15 @@ class ViewProcess:
             pass
 
     def _run_bridge(self) -> None:
-        from urbop.robot.realtime import NORMAL_SCHEDULING, restore_scheduling
+        from urbop.robot.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
 
-        restore_scheduling(NORMAL_SCHEDULING)  # never at the loop's priority, whoever started it
+        # SCHED_FIFO 1 where permitted: above every normal thread, so that it is never preempted by
+        # a browser or any other program while it holds the interpreter lock (the loop's raised
+        # path would wait for it: the priority inversion that cost the loop 1.2-1.7x with a page
+        # open on a busy machine), and below the loop's path (10) and the streamer (20). Its work
+        # is bounded by the page's rates (10 news and at most 10 downscales of 0.4 ms a second).
+        restore_scheduling(NORMAL_SCHEDULING)
+        self.bridge_scheduling = request_fifo(self.bridge_rt_priority)
         link = self._link
         last_sig: tuple = ()
         period = 1.0 / NEWS_HZ

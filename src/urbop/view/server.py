@@ -73,14 +73,17 @@ def _static(name: str) -> bytes:
 
 def make_view_server(feed: ViewFeed, host: str = "127.0.0.1", port: int = 0):
     """The live view's server for ``feed``: in a process of its own (:class:`urbop.view.proc.ViewProcess`),
-    or with ``URBOP_VIEW_IN_THREAD=1`` a :class:`PageServer` thread in this one. Both have
+    or with ``URBOP_VIEW_IN_THREAD=1`` a :class:`PageServer` thread in this one
+    (``URBOP_VIEW_BRIDGE_RT_PRIORITY``: the bridge thread's SCHED_FIFO priority, default 1, 0 for
+    normal scheduling; both switches are for ``benchmarks/view.py``'s comparisons). Both have
     ``start()`` (the URL, or :class:`ConfigError` in one line), ``close(linger_s)``, ``stats()``,
     ``feed``, ``host``, ``port`` and ``url``."""
     if os.environ.get("URBOP_VIEW_IN_THREAD", "") == "1":
         return PageServer(feed, host, port)
-    from urbop.view.proc import ViewProcess
+    from urbop.view.proc import BRIDGE_RT_PRIORITY, ViewProcess
 
-    return ViewProcess(feed, host, port)
+    prio = os.environ.get("URBOP_VIEW_BRIDGE_RT_PRIORITY", "")
+    return ViewProcess(feed, host, port, int(prio) if prio.strip().isdigit() else BRIDGE_RT_PRIORITY)
 
 
 class PageServer:
