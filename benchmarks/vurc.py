@@ -29,7 +29,7 @@ import statistics
 import time
 from pathlib import Path
 
-from urbop.robot.realtime import request_fifo
+from urbop.realtime import request_fifo
 from urbop.sim.vurc import VurcProcess
 from urbop.sim.vurc.arm import trapezoid_duration
 from urbop.sim.vurc.rtdeclient import RtdeProbe

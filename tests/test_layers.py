@@ -20,7 +20,7 @@ LAYERS: dict[str, int] = {
     "control": 3, "vision": 3,
     # the neutral loop layer and the output helpers every layer above may use
     # the live view (fed by the loops through callbacks; imports only config/errors)
-    "loop": 2, "view": 2, "runio": 2, "outdir": 2, "video": 2, "plots": 2, "progress": 2,
+    "loop": 2, "view": 2, "realtime": 2, "runio": 2, "outdir": 2, "video": 2, "plots": 2, "progress": 2,
     "config": 1, "errors": 1, "__init__": 1, "data": 1,
 }
 NAMES = {v: k for k, v in {"commands (CLI)": 7, "experiments": 6, "sim/record": 5, "robot": 4,

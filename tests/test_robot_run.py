@@ -251,9 +251,11 @@ def test_the_run_keeps_the_heap_made_before_it_out_of_its_garbage_collections():
 
 
 def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
-    """[robot] loop_rt_priority: detection and the controller run under SCHED_FIFO where the OS
-    permits it; the rest of each frame (the record's hooks, which may start threads that would
-    inherit it) and everything after the run at the thread's own scheduling."""
+    """[robot] loop_rt_priority: the camera's read (its wait and decode: a loop that decoded at
+    normal scheduling fell to 10-25 Hz beside a browser on busy cores), detection and the
+    controller run under SCHED_FIFO where the OS permits it; the rest of each frame (the
+    record's hooks, which may start threads that would inherit it) and everything after the run
+    at the thread's own scheduling."""
     import os
 
     from urbop.sim.vurc.launcher import fifo_permitted
@@ -261,7 +263,7 @@ def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
     cfg = load_config(overrides=small_camera_overrides())
     arm, geom, rig, src, cal, det = rig_setup(cfg)
     inner = make_controller(cfg)
-    in_update, in_hook = [], []
+    in_update, in_hook, in_read = [], [], []
 
     class Watching:
         def reset(self):
@@ -280,6 +282,8 @@ def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
 
         def read(self):
             self.n += 1
+            in_read.append((os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0),
+                            os.sched_getparam(0).sched_priority))
             return src.read() if self.n <= 15 else None
 
         def close(self):
@@ -287,13 +291,13 @@ def test_the_path_from_frame_to_mailbox_runs_raised_and_nothing_else_does():
 
     before = os.sched_getscheduler(0)
     res = run_on_rig(cfg, arm, geom, rig, cal, det, Camera(), controller=Watching(), on_frame=on_frame)
-    assert res.reason == "end of source" and len(in_update) == 15
+    assert res.reason == "end of source" and len(in_update) == 15 and len(in_read) == 16
     assert set(in_hook) == {before} and os.sched_getscheduler(0) == before
     if fifo_permitted():
-        assert set(in_update) == {(os.SCHED_FIFO, cfg.robot.loop_rt_priority)}
+        assert set(in_update) == set(in_read) == {(os.SCHED_FIFO, cfg.robot.loop_rt_priority)}
         assert res.streamer["loop_realtime"] == f"SCHED_FIFO {cfg.robot.loop_rt_priority}"
     else:
-        assert set(in_update) == {(before, 0)}
+        assert set(in_update) == set(in_read) == {(before, 0)}
         assert res.streamer["loop_realtime"].startswith("not granted")
 
 

@@ -73,7 +73,8 @@ def _get(url: str, method: str = "GET", headers: dict | None = None) -> tuple[in
         return e.code, e.read()
 
 
-def test_the_server_serves_the_page_from_the_package_and_only_stop_acts():
+def _stoppable_server():
+    """A started view server on a feed whose STOP sets the returned event."""
     pytest.importorskip("aiohttp")
     from urbop.view.server import make_view_server
 
@@ -81,7 +82,11 @@ def test_the_server_serves_the_page_from_the_package_and_only_stop_acts():
     pressed = threading.Event()
     feed.allow_stop(pressed.set)
     server = make_view_server(feed, "127.0.0.1", 0)
-    url = server.start()
+    return feed, pressed, server, server.start()
+
+
+def test_the_server_serves_the_page_from_the_package_and_only_stop_acts():
+    feed, pressed, server, url = _stoppable_server()
     try:
         assert re.fullmatch(r"http://127\.0\.0\.1:\d+/", url) and server.port != 0
         status, body = _get(url)
@@ -165,14 +170,7 @@ def test_the_page_is_served_by_a_process_of_its_own_that_a_ctrl_c_does_not_end()
     """Nothing of the page's work runs in the loop's process (only the bridge thread); a SIGINT
     that reaches the view's process (Ctrl-C goes to the whole process group) leaves it serving,
     and the parent's STOP path still answers through it."""
-    pytest.importorskip("aiohttp")
-    from urbop.view.server import make_view_server
-
-    feed = ViewFeed("run", {"title": "t"})
-    pressed = threading.Event()
-    feed.allow_stop(pressed.set)
-    server = make_view_server(feed, "127.0.0.1", 0)
-    url = server.start()
+    feed, pressed, server, url = _stoppable_server()
     try:
         assert server.pid is not None and server.pid != os.getpid() and _alive(server.pid)
         names = {t.name: t for t in threading.enumerate()}

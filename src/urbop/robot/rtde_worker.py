@@ -24,7 +24,7 @@ import threading
 import time
 from multiprocessing.connection import Connection
 
-from urbop.robot.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
+from urbop.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
 
 
 class Worker:

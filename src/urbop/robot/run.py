@@ -31,7 +31,7 @@ from urbop.loop.schema import run_frame_row
 from urbop.loop.step import LEVEL, TRACK, LoopStep, mailbox_decision
 from urbop.robot.arm import Arm
 from urbop.robot.geometry import PlateGeometry, tool_offset, pose_to_matrix
-from urbop.robot.realtime import RaisedSection
+from urbop.realtime import RaisedSection
 from urbop.robot.safety import EnvelopeLimits, SafetyEnvelope, inclination_rad
 from urbop.robot.streamer import Streamer, StreamTiming, TickRecord, TiltMailbox, lateness_stats
 from urbop.vision.calibration import PlateCalibration
@@ -339,12 +339,15 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
             if duration_s is not None and now - result.started_s >= duration_s:
                 result.reason = "duration"
                 break
+            # Raised from the read on: the camera's decode is on the frame's path to the arm, and a
+            # loop thread that decodes at normal scheduling beside a browser on 2 busy cores fell
+            # to 10-25 Hz (benchmarks/view.py --rig: 75-208 of 241 frames; raised, 240-241).
+            raised.enter()
             frame = source.read()
             if frame is None:
                 result.reason = "end of source"
                 event("camera", {"message": "the frame source ended"})
                 break
-            raised.enter()
             t_proc0 = frame.available_s
             if not math.isfinite(t_proc0):
                 t_proc0 = time.monotonic()

@@ -57,7 +57,7 @@ from urbop.errors import ConnectionLostError, RobotError, UrbopError
 from urbop.loop.step import HOLD, LEVEL, TRACK
 from urbop.robot.arm import Arm, ArmState
 from urbop.robot.kinematics import UR3E_JOINT_SPEED_MAX_RAD_S, joint_speed_ratio, joint_speeds
-from urbop.robot.realtime import request_fifo
+from urbop.realtime import request_fifo
 from urbop.robot.safety import SafetyEnvelope, clamp_inclination, inclination_rad
 
 SERVO_T_MAX_S = 0.008

@@ -261,7 +261,7 @@ class ViewProcess:
             pass
 
     def _run_bridge(self) -> None:
-        from urbop.robot.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
+        from urbop.realtime import NORMAL_SCHEDULING, request_fifo, restore_scheduling
 
         # SCHED_FIFO 1 where permitted: above every normal thread, so that it is never preempted by
         # a browser or any other program while it holds the interpreter lock (the loop's raised
@@ -384,7 +384,7 @@ def _child(rfd: int, wfd: int, memfd: int, host: str, port: int) -> int:
 
     import numpy as np
 
-    from urbop.robot.realtime import NORMAL_SCHEDULING, restore_scheduling
+    from urbop.realtime import NORMAL_SCHEDULING, restore_scheduling
     from urbop.view.server import PageServer
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -26,10 +26,10 @@ class RaisedSection:
     """SCHED_FIFO at ``priority`` for the calling thread between :meth:`enter` and
     :meth:`leave`, and its own scheduling again outside.
 
-    For the 30 Hz loop: the path from a frame to the tilt in the mailbox (detection, the
-    controller) runs raised, so that another program on the machine (a browser showing the live
-    view, say) cannot take the core from it; the rest of each frame (the record, the view,
-    status lines) runs as before. Raised per section rather than for the whole run, because
+    For the 30 Hz loop: the path from reading a frame to the tilt in the mailbox (the camera's
+    wait and decode, detection, the controller) runs raised, so that another program on the
+    machine (a browser showing the live view, say) cannot take the core from it; the rest of each
+    frame (the record, the view, status lines) runs as before. Raised per section rather than for the whole run, because
     threads and processes inherit their creator's scheduling, and the record's video encoder
     thread, made at the first frame, must not run at the loop's priority. Asked once: if the OS
     refuses, the loop runs as before and ``granted`` says why."""
