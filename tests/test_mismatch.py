@@ -165,3 +165,27 @@ def test_the_learned_gain_finds_a_solid_ball():
     assert solid.metrics.settling_time_1cm_s is not None and solid.metrics.settling_time_1cm_s <= 2.0
     shell = run({})
     assert shell.controller["estimator"]["learned"]["gain_scale"] == pytest.approx(1.0, abs=0.03)
+
+
+def test_a_ball_cycling_on_a_plate_with_less_friction_than_modelled_has_it_cut():
+    """The model believes 0.002 g of rolling resistance; the twin's plate has none. The plan's
+    expected braking and the compensation's negative damping kept the LQR's ball in a +-8 mm
+    cycle, never in the 5 mm band (issue 14's matrix: 0 % held). Each swing across the set-point
+    cuts the modelled friction (``friction_cycle_cut``); the ball then holds the band. With more
+    friction than modelled (0.006 g) the ball stops short instead, and nothing is cut."""
+    def runs(cell, extra=None):
+        return [simulate(load_config(overrides={**ROBUST_BASE, **cell, "sim.seed": k + 1, "control.controller": "lqr",
+                                                **(extra or {})}),
+                         actuator_phase_s=k * (1 / 3) / 4) for k in range(4)]
+    frictionless = {"mismatch.rolling_resistance": 0.0}
+    cut = runs(frictionless)
+    learned = [r.controller["estimator"]["learned"] for r in cut]
+    assert all(x["friction_cuts"] >= 1 and x["friction_scale"] < 0.5 for x in learned), learned
+    t5 = [r.metrics.settling_time_5mm_s for r in cut]
+    assert all(t is not None for t in t5), t5                      # measured 2.8-3.8 s
+    uncut = runs(frictionless, {"control.friction_cycle_cut": 1.0})
+    assert all(r.metrics.settling_time_5mm_s is None for r in uncut)    # the cycle this guards against
+    assert all(r.controller["estimator"]["learned"]["friction_scale"] == 1.0 for r in uncut)
+    stiff = runs({"mismatch.rolling_resistance": 0.006})
+    assert [r.controller["estimator"]["learned"]["friction_cuts"] for r in stiff] == [0] * 4
+    assert all(r.metrics.settling_time_5mm_s is not None for r in stiff)

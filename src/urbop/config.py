@@ -146,6 +146,7 @@ class ControlConfig:
     stuck_integral_limit_rad: float = _f(0.03, lo=0.0, hi=0.5)     # ... never more than this
     stuck_speed_mps: float = _f(0.01, lo=0.0, hi=1.0)              # ... learned only while the ball is slower than this
     stuck_band_m: float = _f(0.015, lo=0.0, hi=0.2)                # ... and closer to the set-point than this
+    friction_cycle_cut: float = _f(0.3, lo=0.0, hi=1.0)            # place/lqr/mpc: each small cycle about the set-point cuts the modelled friction by this (1: off)
 
 
 @dataclass(frozen=True)

@@ -149,5 +149,6 @@ def make_controller(cfg: Config) -> BallController:
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
         stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,
         stuck_speed_mps=c.stuck_speed_mps, stuck_band_m=c.stuck_band_m,
+        friction_cycle_cut=c.friction_cycle_cut,
         latency_bank_s=c.kf_latency_bank_s, pickup_period_s=pickup_period_s,
         learn_arm_latency=c.learn_arm_latency, arm_latency_max_s=c.learn_arm_latency_max_s)

@@ -186,6 +186,9 @@ class BallEstimator:
         self.reset()
 
     def reset(self) -> None:
+        # A factor on the configured rolling resistance that the controller may lower when the
+        # ball cycles about its set-point (StateFeedbackController._watch_cycles); 1 after a reset.
+        self.friction_scale = 1.0
         self.x = np.zeros((2, self.n))            # per axis: [p, v(, bias)(, rolling resistance)]
         self.P = np.zeros((2, self.n, self.n))
         # The learned rolling resistance (m/s^2) and its variance, per axis: a property of the
@@ -216,7 +219,7 @@ class BallEstimator:
         """The rolling resistance (m/s^2) the model uses now: the configured one, or what the
         filter has learned (the mean of the two axes' estimates, never below zero)."""
         if self._if is None:
-            return self.cfg.rolling_decel_mps2
+            return self.cfg.rolling_decel_mps2 * self.friction_scale
         if self.tracking:
             return max(0.0, 0.5 * (float(self.x[0, self._if]) + float(self.x[1, self._if])))
         return max(0.0, 0.5 * (self._fric[0][0] + self._fric[1][0]))
@@ -235,7 +238,7 @@ class BallEstimator:
 
     def _axis_friction(self, x: np.ndarray) -> tuple[float, float]:
         if self._if is None:
-            c = self.cfg.rolling_decel_mps2
+            c = self.cfg.rolling_decel_mps2 * self.friction_scale
             return (c, c)
         return (max(0.0, float(x[0, self._if])), max(0.0, float(x[1, self._if])))
 

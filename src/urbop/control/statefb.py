@@ -293,6 +293,7 @@ class StateFeedbackController:
                  lqr_horizon_s: float = 0.0, rest_band_m: float = 0.0, rest_speed_mps: float = 0.0,
                  stuck_integral_rad_per_m_s: float = 0.0, stuck_integral_limit_rad: float = 0.0,
                  stuck_speed_mps: float = 0.01, stuck_band_m: float = 0.015,
+                 friction_cycle_cut: float = 1.0,
                  latency_bank_s: Sequence[float] = (),
                  pickup_period_s: float | None = None, learn_arm_latency: bool = False,
                  arm_latency_max_s: float = 0.25) -> None:
@@ -341,6 +342,7 @@ class StateFeedbackController:
         self.stuck_limit = stuck_integral_limit_rad
         self.stuck_speed_mps = stuck_speed_mps
         self.stuck_band_m = stuck_band_m
+        self.friction_cycle_cut = friction_cycle_cut
         # The streamer's own pick-up period (servo mode may stream faster than the frames come):
         # the mpc holds each target from its pick-up to the pick-up after the next frame.
         self.pickup_period_s = pickup_period_s if pickup_period_s else timing.period_s
@@ -400,6 +402,11 @@ class StateFeedbackController:
         self.rejected = 0
         self._stuck = [0.0, 0.0]          # the learned tilt offset (rad), see _stuck_offset
         self._stuck_t: float | None = None
+        self._side = [0, 0]               # per axis: which side of the set-point the ball is on (_watch_cycles)
+        self._peak = [0.0, 0.0]           # ... how far off it the ball got on that side
+        self._crossings = [0, 0]
+        self.friction_scale = 1.0         # the modelled rolling resistance's factor, 1 until a cycle cuts it
+        self.friction_cuts = 0
 
     def update(self, meas: Measurement) -> ControlOutput:
         checked = finite_measurement(meas)
@@ -443,6 +450,7 @@ class StateFeedbackController:
             raw = self._mpc_command(now, pickup, t_eff, u_from)
         else:
             raw = self._place_command(t_eff, u_from)
+        self._watch_cycles(now, est_now)
         offset = self._stuck_offset(now, est_now)
         raw = (raw[0] + offset[0], raw[1] + offset[1])
         cmd = (min(self.max_tilt, max(-self.max_tilt, raw[0])), min(self.max_tilt, max(-self.max_tilt, raw[1])))
@@ -496,6 +504,41 @@ class StateFeedbackController:
             best = min(range(len(self._bank)), key=lambda i: math.inf if math.isnan(self._nis[i]) else self._nis[i])
             if not math.isnan(self._nis[best]) and not math.isnan(cur) and self._nis[best] < self.BANK_SWITCH_RATIO * cur:
                 self._chosen = best
+
+    CYCLE_HYSTERESIS_M = 0.002        # the ball changes side of the set-point when it is this far past it
+    CYCLE_PEAK_M = (0.005, 0.02)      # a swing that peaked this far off counts as a cycle (nearer: noise; further:
+                                      # the loop's own transient)
+
+    def _watch_cycles(self, now: float, est) -> None:
+        """Cut the modelled rolling resistance when the ball swings across a fixed set-point.
+
+        The model's rolling resistance is the only thing it assumes that can feed energy into the
+        loop: the plan counts on a braking that a plate with less friction does not give, and the
+        compensation adds, near rest, negative damping; on a frictionless plate the LQR then keeps
+        the ball in a +-10 mm cycle, never in the 5 mm band. That cycle is the signature: the ball
+        crosses the set-point after a swing of 5-20 mm (the first crossing, the end of the
+        approach, does not count). Each such crossing multiplies the modelled resistance, in every
+        filter of the bank and in the plan, by ``friction_cycle_cut``. A plate with more friction
+        than modelled stops the ball short instead (no crossing: the stuck integral's case), so
+        this never raises it. Kept for the run (the plate does not change); ``reset`` restores it."""
+        if self.friction_cycle_cut >= 1.0 or not isinstance(self.setpoint, FixedPoint):
+            return
+        ref = self.setpoint.at(self._rel(now))
+        lo, hi = self.CYCLE_PEAK_M
+        for a in (0, 1):
+            err = est.pos_m[a] - ref.pos_m[a]
+            side = 1 if err > self.CYCLE_HYSTERESIS_M else (-1 if err < -self.CYCLE_HYSTERESIS_M else 0)
+            if side and self._side[a] and side != self._side[a]:
+                self._crossings[a] += 1
+                if self._crossings[a] > 1 and lo < self._peak[a] < hi:
+                    self.friction_scale *= self.friction_cycle_cut
+                    self.friction_cuts += 1
+                    for _, e in self._bank:
+                        e.friction_scale = self.friction_scale
+                self._peak[a] = 0.0
+            if side:
+                self._side[a] = side
+            self._peak[a] = max(self._peak[a], abs(err))
 
     def _stuck_offset(self, now: float, est) -> XY:
         """A tilt offset integrated from the position error only while the ball is (nearly) at
@@ -681,6 +724,8 @@ class StateFeedbackController:
                                       "latency_bank_s": [x for x, _ in self._bank],
                                       "gain_scale": self.estimator.gain_scale() if e.estimate_gain else None,
                                       "rolling_decel_mps2": self.estimator.friction_decel() if e.estimate_friction else None,
+                                      "friction_scale": self.friction_scale,
+                                      "friction_cuts": self.friction_cuts,
                                       "arm_latency_s": self.timing.latency_s if self.arm_learner is not None else None,
                                       "arm_latency_fits": (self.arm_learner.fits, self.arm_learner.changes)
                                       if self.arm_learner is not None else None,
