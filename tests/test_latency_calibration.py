@@ -141,6 +141,35 @@ def test_ctrl_c_during_the_calibration_levels_stops_and_writes_nothing(tmp_path)
     assert not out.exists()
 
 
+@pytest.mark.realtime
+def test_a_ctrl_c_after_the_trials_waits_for_the_file(tmp_path):
+    """The experiment's loop has ended and a Ctrl-C comes while its trials are estimated (sent
+    by the process to itself from inside the estimate, so that it lands in that window every
+    time): it is held and said, the file is written, then it acts (exit 130)."""
+    conf = tmp_path / "small.toml"
+    conf.write_text(SMALL_CAMERA)
+    out = tmp_path / "latency.toml"
+    code = ("import os, signal, sys\n"
+            "import urbop.commands.calibrate as c\n"
+            "orig = c._estimate\n"
+            "def estimate(*a):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    return orig(*a)\n"
+            "c._estimate = estimate\n"
+            "from urbop.cli import main\n"
+            f"sys.exit(main(['calibrate', 'latency', '--sim', '--vurc', '--config', {str(conf)!r}, '--trials', '3', "
+            f"'--out', {str(out)!r}]))\n")
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
+                       stdin=subprocess.DEVNULL)
+    assert p.returncode == 130, (p.stdout, p.stderr)
+    assert "urbop calibrate latency: finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr
+    assert "Traceback" not in p.stderr, p.stderr
+    assert "wrote " in p.stdout and "the plate was levelled and the arm stopped" in p.stdout, p.stdout
+    cam, arm = read_latency_file(out)
+    assert 0.0 < cam < 0.3 and 0.0 < arm < 0.2
+
+
 @pytest.mark.parametrize("args, match", [
     (["--sim", "--robot-ip", "127.0.0.9"], "choose one"),
     (["--vurc"], "--vurc is for --sim"),

@@ -147,6 +147,34 @@ def test_sweep_sim_ctrl_c_mid_trial_levels_stops_and_counts_no_row(tmp_path):
     assert json.loads((out / "summary.json").read_text())["finished"] == 0
 
 
+def test_sweep_sim_ctrl_c_while_a_trials_outputs_are_written_keeps_the_trial(tmp_path):
+    """Trial 1's loop has ended (its "stopped" event is on disk) and a Ctrl-C comes while its
+    files are written: it is held and said, the trial's files and its row in results.csv are
+    finished, then the sweep stops (exit 130) without starting trial 2; --resume runs only that."""
+    out = tmp_path / "sw"
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    p = subprocess.Popen([sys.executable, "-m", "urbop", "sweep", "--config", str(_small(tmp_path)), "--sim",
+                          "--quiet", "--set", "kp=2.8,4.2", "--set", "kd=3.7", "--units", "paper",
+                          "--starts", "60,0", "--duration", "2", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    events = out / "trials" / "0000" / "events.jsonl"
+    end = time.monotonic() + 120
+    while not (events.exists() and '"stopped"' in events.read_text()):
+        assert p.poll() is None and time.monotonic() < end, p.communicate()
+        time.sleep(0.005)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, (stdout, stderr)
+    assert "urbop sweep: finishing the run's outputs first (Ctrl-C again to abandon them)" in stderr, stderr
+    assert "Traceback" not in stderr
+    rows = _rows(out / "results.csv")
+    assert [r["trial"] for r in rows] == ["0"], rows          # the finished trial is kept, whole
+    s = json.loads((out / "trials" / "0000" / "summary.json").read_text())
+    assert s["reason"] == "duration" and s["streamer"]["arm_stopped"] is True
+    assert not (out / "trials" / "0001").exists()            # the sweep stopped before the next trial
+    assert json.loads((out / "summary.json").read_text())["finished"] == 1
+
+
 # -- --robot-ip against the virtual controller, a recorded ball as the camera (a rehearsal) ------
 BALL_M = (0.06, 0.01)
 

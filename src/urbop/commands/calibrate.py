@@ -394,7 +394,19 @@ def _latency_twin(cfg, args: argparse.Namespace) -> int:
 def _latency_live(cfg, args: argparse.Namespace) -> int:
     """The step experiment through the live path: on the arm at --robot-ip with a camera, or
     (--sim --vurc) through the virtual controller with the twin's camera, whose [mismatch]
-    camera_latency_s delays each frame."""
+    camera_latency_s delays each frame. A Ctrl-C or SIGTERM after the experiment's loop has
+    ended (while the arm is disconnected, the trials estimated, the file written) waits for the
+    file, then acts: finished trials are not thrown away; a second one abandons them."""
+    from urbop.robot.run import SignalsHeld
+
+    held = SignalsHeld("urbop calibrate latency")
+    try:
+        return _latency_live_held(cfg, args, held)
+    finally:
+        held.release()
+
+
+def _latency_live_held(cfg, args: argparse.Namespace, held) -> int:
     import statistics
 
     from urbop.commands.run import (RUN_SIM_MISMATCH, _check_source_calibrations, _connect_and_check,
@@ -445,7 +457,7 @@ def _latency_live(cfg, args: argparse.Namespace) -> int:
 
         return run_loop(cfg, source=source, arm=arm, geometry=geom, detector=detector, calibration=cal,
                         controller=exp, duration_s=None, on_tick=exp.on_tick, stop_check=stop_check,
-                        on_started=on_started, status=None)
+                        on_started=on_started, status=None, outputs_held=held)
 
     log_args = argparse.Namespace(dry_run=False)
     truth_line = ""

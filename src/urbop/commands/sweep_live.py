@@ -189,6 +189,20 @@ class _Rig:
         return (0.0, 0.0) if g is None else g.tilt_of_tcp_pose(self.recv.pose())
 
 
+_OUTPUTS_HELD = None
+
+
+def _outputs_held():
+    """The live sweep's :class:`~urbop.robot.run.SignalsHeld`: a Ctrl-C or SIGTERM that comes
+    after a trial's loop has ended waits until the trial's files and its row in results.csv are
+    written (a finished trial is kept), then stops the sweep; a second one abandons them."""
+    global _OUTPUTS_HELD
+    if _OUTPUTS_HELD is None:
+        from urbop.robot.run import SignalsHeld
+        _OUTPUTS_HELD = SignalsHeld("urbop sweep")
+    return _OUTPUTS_HELD
+
+
 def _trial_line(plan, trial, n: int, total: int) -> str:
     vals = ", ".join(f"{p.name} {p.shown(v):.4g}" for p, v in zip(plan.params, trial.values))
     return (f"trial {n}/{total} (#{trial.index}): {vals}; start ({trial.start_mm[0]:g}, {trial.start_mm[1]:g}) mm")
@@ -257,8 +271,10 @@ def run_one(rig: _Rig, cfg: Config, start_mm: tuple[float, float], out: Path, *,
                               controller=controller, duration_s=cfg.sim.duration_s, on_frame=on_frame,
                               on_tick=writers.tick, on_event=writers.event, status=status,
                               truth=(lambda f: f.truth) if sim_rig is not None else None, stop_check=stop_check,
-                              on_started=sim_rig.release if sim_rig is not None else None)
+                              on_started=sim_rig.release if sim_rig is not None else None,
+                              outputs_held=_outputs_held())
         finally:
+            _outputs_held().hold()          # the loop is over: the trial's outputs are finished first
             writers.close(result)
             try:
                 arm.disconnect()
@@ -369,23 +385,28 @@ def _run_trials(rig: _Rig, plan, out: Path, args: argparse.Namespace, done: set[
                 print(_trial_line(plan, trial, n, len(todo)))
                 cfg = plan.spec(trial).cfg
                 try:
-                    o = run_one(rig, cfg, trial.start_mm, out / "trials" / f"{trial.index:04d}",
-                                place_timeout_s=place_timeout, quiet=args.quiet)
-                except KeyboardInterrupt:
-                    o = TrialOutcome("interrupted")
-                except UrbopError as exc:
-                    o = TrialOutcome("error", str(exc))
-                if o.reason in ("interrupted", "terminated", "error"):
-                    if o.summary.get("streamer"):
-                        print(f"  trial stopped ({o.reason}); {arm_state_line(o.summary['streamer'])}; not counted")
-                    return o.reason, o.error
-                append_trials(plan, out, f, [(trial, o.metrics, o.trace)], cols)
-                m = o.metrics
-                ts = m["settling_time_1cm_s"]
-                print(f"  {m['outcome']}" + (f", settled to 1 cm at {ts:.2f} s" if ts is not None else "")
-                      + (f", lost the ball at {m['fell_off_at_s']:.2f} s" if m["fell_off"] else "")
-                      + f"; steady-state error {1000 * m['steady_state_error_m']:.1f} mm; "
-                      + arm_state_line(o.summary.get("streamer", {})))
+                    try:
+                        o = run_one(rig, cfg, trial.start_mm, out / "trials" / f"{trial.index:04d}",
+                                    place_timeout_s=place_timeout, quiet=args.quiet)
+                    except KeyboardInterrupt:
+                        o = TrialOutcome("interrupted")
+                    except UrbopError as exc:
+                        o = TrialOutcome("error", str(exc))
+                    if o.reason in ("interrupted", "terminated", "error"):
+                        if o.summary.get("streamer"):
+                            print(f"  trial stopped ({o.reason}); {arm_state_line(o.summary['streamer'])}; not counted")
+                        return o.reason, o.error
+                    append_trials(plan, out, f, [(trial, o.metrics, o.trace)], cols)
+                    m = o.metrics
+                    ts = m["settling_time_1cm_s"]
+                    print(f"  {m['outcome']}" + (f", settled to 1 cm at {ts:.2f} s" if ts is not None else "")
+                          + (f", lost the ball at {m['fell_off_at_s']:.2f} s" if m["fell_off"] else "")
+                          + f"; steady-state error {1000 * m['steady_state_error_m']:.1f} mm; "
+                          + arm_state_line(o.summary.get("streamer", {})))
+                finally:
+                    # A signal held while the trial's outputs were written acts now: the trial is
+                    # kept, the sweep stops (KeyboardInterrupt / Terminated, below).
+                    _outputs_held().release()
                 if o.lost_ball and n < len(todo):
                     what = f"trial #{trial.index} lost the ball"
                     if args.yes:
