@@ -170,6 +170,72 @@ def test_a_ctrl_c_after_the_trials_waits_for_the_file(tmp_path):
     assert 0.0 < cam < 0.3 and 0.0 < arm < 0.2
 
 
+def _calibrate_with_a_signal_from(where: str, sig: int, conf, out) -> subprocess.CompletedProcess:
+    """calibrate latency --sim --vurc in a child that sends itself ``sig`` from inside ``where``
+    (a module attribute the command looks up when it gets there), so it lands in that window;
+    the virtual controllers' pids at that moment go to ``out``.vurc."""
+    mod, name = where.rsplit(".", 1)
+    code = ("import os, signal, sys\n"
+            f"import {mod} as m\n"
+            f"orig = m.{name}\n"
+            "def hooked(*a, **k):\n"
+            "    from urbop.sim.vurc.launcher import _LIVE\n"
+            f"    open({str(out) + '.vurc'!r}, 'w').write(' '.join(str(v.pid) for v in _LIVE))\n"
+            f"    os.kill(os.getpid(), {int(sig)})\n"
+            "    return orig(*a, **k)\n"
+            f"m.{name} = hooked\n"
+            "from urbop.cli import main\n"
+            f"sys.exit(main(['calibrate', 'latency', '--sim', '--vurc', '--config', {str(conf)!r}, '--trials', '3', "
+            f"'--out', {str(out)!r}]))\n")
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
+                          stdin=subprocess.DEVNULL)
+
+
+@pytest.mark.realtime
+def test_a_sigterm_after_the_trials_writes_the_file_and_exits_143(tmp_path):
+    """As a Ctrl-C: held while the trials are estimated and the file written; then the command
+    ends in one line with exit 143 (it died of the signal, silently, before)."""
+    conf = tmp_path / "small.toml"
+    conf.write_text(SMALL_CAMERA)
+    out = tmp_path / "latency.toml"
+    p = _calibrate_with_a_signal_from("urbop.commands.calibrate._estimate", signal.SIGTERM, conf, out)
+    assert p.returncode == 143, (p.returncode, p.stdout, p.stderr)
+    assert "urbop calibrate latency: finishing the run's outputs first (SIGTERM again to abandon them)" in p.stderr
+    assert "urbop calibrate latency: terminated (SIGTERM)" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr, p.stderr
+    assert "the plate was levelled and the arm stopped" in p.stdout, p.stdout
+    cam, arm = read_latency_file(out)
+    assert 0.0 < cam < 0.3 and 0.0 < arm < 0.2
+
+
+@pytest.mark.realtime
+def test_a_sigterm_while_connecting_ends_in_one_line_with_the_arm_let_go(tmp_path):
+    """A SIGTERM while the arm is being connected and checked (before the experiment's loop)
+    runs every ``finally``: the arm disconnected, the virtual controller shut down, one line,
+    exit 143, no file (it killed the process where it stood before, and left the virtual
+    controller, in a session of its own, serving on loopback)."""
+    conf = tmp_path / "small.toml"
+    conf.write_text(SMALL_CAMERA)
+    out = tmp_path / "latency.toml"
+    p = _calibrate_with_a_signal_from("urbop.commands.run._connect_and_check", signal.SIGTERM, conf, out)
+    assert p.returncode == 143, (p.returncode, p.stdout, p.stderr)
+    assert p.stderr.strip().splitlines()[-1].startswith("urbop calibrate latency: terminated (SIGTERM)"), p.stderr
+    assert "Traceback" not in p.stderr, p.stderr
+    assert not out.exists()
+    pids = [int(x) for x in (tmp_path / "latency.toml.vurc").read_text().split()]
+    assert pids, "the hook saw no virtual controller"
+    deadline = time.monotonic() + 10.0
+    alive = pids
+    while alive and time.monotonic() < deadline:
+        alive = [pid for pid in pids if os.path.exists(f"/proc/{pid}") and
+                 open(f"/proc/{pid}/stat").read().split(")")[-1].split()[0] != "Z"]
+        time.sleep(0.1)
+    for pid in alive:
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, f"virtual controller(s) {alive} outlived the command"
+
+
 @pytest.mark.parametrize("args, match", [
     (["--sim", "--robot-ip", "127.0.0.9"], "choose one"),
     (["--vurc"], "--vurc is for --sim"),

@@ -263,6 +263,30 @@ def test_a_ctrl_c_while_the_outputs_are_written_waits_for_them(tmp_path):
     assert rec.meta["closed"] and rec.meta["complete"] and len(rec.frames) == s["frames"]
 
 
+def test_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path):
+    """A Ctrl-C held while the outputs are written, and the writing then fails (both from inside
+    the summary, so they land in that window every time): the run ends on the error, in one line
+    with exit 1, not as "interrupted" (the held signal, delivered in a ``finally``, replaced it)."""
+    (tmp_path / "small.toml").write_text(SMALL_TOML)
+    code = ("import os, signal, sys\n"
+            "import urbop.commands.run as r\n"
+            "from urbop.errors import RobotError\n"
+            "def summary(*a, **k):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    raise RobotError('the summary could not be made (the test says so)')\n"
+            "r._summary = summary\n"
+            "from urbop.cli import main\n"
+            f"sys.exit(main(['run', '--sim', '--config', {str(tmp_path / 'small.toml')!r}, '--duration', '1', "
+            f"'--quiet', '--out', {str(tmp_path / 'out')!r}]))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(SRC)), stdin=subprocess.DEVNULL)
+    assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
+    assert "finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == ("urbop run: error: the summary could not be made "
+                                                 "(the test says so)"), p.stderr
+    assert "interrupted" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_a_killed_live_run_loses_at_most_about_the_last_second(tmp_path, capsys):

@@ -175,6 +175,35 @@ def test_sweep_sim_ctrl_c_while_a_trials_outputs_are_written_keeps_the_trial(tmp
     assert json.loads((out / "summary.json").read_text())["finished"] == 1
 
 
+def test_sweep_sim_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path):
+    """A Ctrl-C is held while trial 1's outputs are written and the writing then fails (both sent
+    and raised from inside the summary, so they land in that window every time): the sweep stops
+    on the error, which it names with exit 1 and --resume, not as "interrupted" (the held signal
+    was delivered over the returning error, whose message was lost)."""
+    out = tmp_path / "sw"
+    code = ("import os, signal, sys\n"
+            "import urbop.commands.run as s\n"
+            "from urbop.errors import RobotError\n"
+            "def summary(*a, **k):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    raise RobotError('summary.json could not be written (the test says so)')\n"
+            "s._summary = summary\n"
+            "from urbop.cli import main\n"
+            f"sys.exit(main(['sweep', '--config', {str(_small(tmp_path))!r}, '--sim', '--quiet', '--set', "
+            f"'kp=2.8,4.2', '--set', 'kd=3.7', '--units', 'paper', '--starts', '60,0', '--duration', '2', "
+            f"'--out', {str(out)!r}]))\n")
+    env = dict(os.environ, PYTHONPATH=str(SRC))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
+                       stdin=subprocess.DEVNULL)
+    assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
+    assert "urbop sweep: finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr, p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert "summary.json could not be written (the test says so)" in last and "--resume" in last, p.stderr
+    assert "interrupted" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (out / "trials" / "0001").exists()            # the sweep stopped at the error
+    assert json.loads((out / "summary.json").read_text())["finished"] == 0
+
+
 # -- --robot-ip against the virtual controller, a recorded ball as the camera (a rehearsal) ------
 BALL_M = (0.06, 0.01)
 

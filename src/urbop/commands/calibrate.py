@@ -396,14 +396,25 @@ def _latency_live(cfg, args: argparse.Namespace) -> int:
     (--sim --vurc) through the virtual controller with the twin's camera, whose [mismatch]
     camera_latency_s delays each frame. A Ctrl-C or SIGTERM after the experiment's loop has
     ended (while the arm is disconnected, the trials estimated, the file written) waits for the
-    file, then acts: finished trials are not thrown away; a second one abandons them."""
-    from urbop.robot.run import SignalsHeld
+    file, then acts: finished trials are not thrown away; a second one abandons them. SIGTERM
+    is an exception for the whole command (as in ``urbop run``): one while the arm is connected
+    and checked runs every ``finally`` (the arm disconnected, the virtual controller stopped) and
+    ends in one line with exit 143."""
+    from urbop.robot.run import SignalsHeld, Terminated, install_sigterm
 
     held = SignalsHeld("urbop calibrate latency")
+    restore = install_sigterm()
     try:
-        return _latency_live_held(cfg, args, held)
+        try:
+            return _latency_live_held(cfg, args, held)
+        finally:
+            held.release()          # a signal held while the file was written acts now
+    except Terminated:
+        sys.stderr.write("urbop calibrate latency: terminated (SIGTERM) before the experiment's loop ran "
+                         "or after it ended\n")
+        return 143
     finally:
-        held.release()
+        restore()
 
 
 def _latency_live_held(cfg, args: argparse.Namespace, held) -> int:

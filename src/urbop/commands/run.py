@@ -78,10 +78,14 @@ def run(args: argparse.Namespace) -> int:
 
     restore = install_sigterm()
     try:
+        code = None
         try:
-            return _run(args)
+            code = _run(args)
+            return code
         finally:
-            _outputs_held().release()       # a signal held while the outputs were written acts now
+            # A signal held while the outputs were written acts now, unless the run failed: its
+            # error (already said, exit 1) is what it ends on.
+            _outputs_held().release(deliver=None if not code else False)
     except Terminated:
         sys.stderr.write("urbop run: terminated (SIGTERM) before the loop ran or after it ended\n")
         return 143

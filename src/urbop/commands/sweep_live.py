@@ -384,6 +384,7 @@ def _run_trials(rig: _Rig, plan, out: Path, args: argparse.Namespace, done: set[
             for n, trial in enumerate(todo, 1):
                 print(_trial_line(plan, trial, n, len(todo)))
                 cfg = plan.spec(trial).cfg
+                o = None
                 try:
                     try:
                         o = run_one(rig, cfg, trial.start_mm, out / "trials" / f"{trial.index:04d}",
@@ -405,8 +406,9 @@ def _run_trials(rig: _Rig, plan, out: Path, args: argparse.Namespace, done: set[
                           + arm_state_line(o.summary.get("streamer", {})))
                 finally:
                     # A signal held while the trial's outputs were written acts now: the trial is
-                    # kept, the sweep stops (KeyboardInterrupt / Terminated, below).
-                    _outputs_held().release()
+                    # kept, the sweep stops (KeyboardInterrupt / Terminated, below); after a trial
+                    # that failed, the sweep stops on its error, which is what it reports.
+                    _outputs_held().release(deliver=False if o is not None and o.reason == "error" else None)
                 if o.lost_ball and n < len(todo):
                     what = f"trial #{trial.index} lost the ball"
                     if args.yes:

@@ -184,7 +184,7 @@ class SignalsHeld:
     :meth:`hold` on the first one is noted (and said, on stderr), not raised, so the record,
     the CSVs and summary.json are finished whole; :meth:`release` restores the handlers and
     delivers the noted signal again (its own handler raises then: exit 130 or 143, the outputs
-    complete). A second one while held raises at once: the way out of a write that hangs.
+    complete), unless the command is ending on an error anyway. A second one while held raises at once: the way out of a write that hangs.
     Main thread only; elsewhere it holds nothing."""
 
     def __init__(self, prog: str = "urbop") -> None:
@@ -216,12 +216,17 @@ class SignalsHeld:
                 signal.signal(sig, h)
         self._restore = restore
 
-    def release(self, deliver: bool = True) -> None:
+    def release(self, deliver: bool | None = None) -> None:
+        """Restore the handlers; deliver the held signal again if ``deliver`` (None: unless an
+        exception is on its way out, in a ``finally``: the error is what ends the command then,
+        and its message must not be replaced by "interrupted")."""
         if self._restore is None:
             return
         self._restore()
         self._restore = None
         sig, self.received = self.received, None
+        if deliver is None:
+            deliver = sys.exc_info()[1] is None
         if deliver and sig is not None:
             signal.raise_signal(sig)
 
