@@ -182,9 +182,14 @@ def test_a_ball_cycling_on_a_plate_with_less_friction_than_modelled_has_it_cut()
     learned = [r.controller["estimator"]["learned"] for r in cut]
     assert all(x["friction_cuts"] >= 1 and x["friction_scale"] < 0.5 for x in learned), learned
     t5 = [r.metrics.settling_time_5mm_s for r in cut]
-    assert all(t is not None for t in t5), t5                      # measured 2.8-3.8 s
+    assert all(t is not None for t in t5), t5                      # measured 2.8-3.7 s
     uncut = runs(frictionless, {"control.friction_cycle_cut": 1.0})
-    assert all(r.metrics.settling_time_5mm_s is None for r in uncut)    # the cycle this guards against
+    # The cycle this guards against: three of the four never hold the band (the fourth enters it
+    # in the run's last 0.4 s, 6 mm mean error); each cut run ends nearer the set-point than its twin.
+    assert sum(r.metrics.settling_time_5mm_s is None for r in uncut) >= 3, [r.metrics.settling_time_5mm_s for r in uncut]
+    assert all(c.metrics.steady_state_error_mean_m < u.metrics.steady_state_error_mean_m - 0.001
+               for c, u in zip(cut, uncut)), [(c.metrics.steady_state_error_mean_m, u.metrics.steady_state_error_mean_m)
+                                              for c, u in zip(cut, uncut)]
     assert all(r.controller["estimator"]["learned"]["friction_scale"] == 1.0 for r in uncut)
     stiff = runs({"mismatch.rolling_resistance": 0.006})
     assert [r.controller["estimator"]["learned"]["friction_cuts"] for r in stiff] == [0] * 4

@@ -142,7 +142,8 @@ class ControlConfig:
     rest_speed_mps: float = _f(0.005, lo=0.0, hi=1.0)
     lost_timeout_s: float = _f(0.5, lo=0.0, hi=60.0, lo_open=True)
     friction_speed_mps: float = _f(0.03, lo=0.0, hi=1.0, lo_open=True)  # modelled friction fades in over this speed
-    stuck_integral_rad_per_m_s: float = _f(2.0, lo=0.0, hi=100.0)  # place/lqr: tilt learned from the error of a ball at rest (0: off)
+    stuck_integral_rad_per_m_s: float = _f(0.7, lo=0.0, hi=100.0)  # lqr/mpc: tilt learned from the error of a ball at rest (0: off)
+    stuck_integral_place_rad_per_m_s: float = _f(2.0, lo=0.0, hi=100.0)  # ... the same for place
     stuck_integral_limit_rad: float = _f(0.03, lo=0.0, hi=0.5)     # ... never more than this
     stuck_speed_mps: float = _f(0.01, lo=0.0, hi=1.0)              # ... learned only while the ball is slower than this
     stuck_band_m: float = _f(0.015, lo=0.0, hi=0.2)                # ... and closer to the set-point than this

@@ -147,7 +147,9 @@ def make_controller(cfg: Config) -> BallController:
                       c.lqr_servo_r_per_rad2 if timing.mode == "servo" else c.lqr_r_per_rad2)), setpoint=setpoint,
         friction_compensation=c.friction_compensation, lqr_horizon_s=c.lqr_horizon_s,
         rest_band_m=c.rest_band_m, rest_speed_mps=c.rest_speed_mps,
-        stuck_integral_rad_per_m_s=c.stuck_integral_rad_per_m_s, stuck_integral_limit_rad=c.stuck_integral_limit_rad,
+        stuck_integral_rad_per_m_s=(c.stuck_integral_place_rad_per_m_s if c.controller == "place"
+                                    else c.stuck_integral_rad_per_m_s),
+        stuck_integral_limit_rad=c.stuck_integral_limit_rad,
         stuck_speed_mps=c.stuck_speed_mps, stuck_band_m=c.stuck_band_m,
         friction_cycle_cut=c.friction_cycle_cut,
         latency_bank_s=c.kf_latency_bank_s, pickup_period_s=pickup_period_s,

@@ -444,15 +444,20 @@ class StateFeedbackController:
             return ControlOutput((0.0, 0.0), (math.nan, math.nan), (math.nan, math.nan))
         est_now = self.estimator.state()
         u_from = self.timeline.at(t_eff)
+        offset = self._stuck_offset(now, est_now)
+        # The learned offset stands in for a force the model does not know: lqr and mpc take it
+        # as part of the feed-forward, so that their tilt states (the plate's tilt, the moves
+        # before) are measured from it. Added after the plan, as before 2026-12-25, the plate's
+        # offset tilt read to them as a deviation to undo: the LQR commanded up to 1.3 deg away
+        # from a ball held 5 mm short, against the integral. place has no tilt state.
         if self.name == "lqr":
-            raw = self._lqr_command(pickup, t_eff, u_from)
+            raw = self._lqr_command(pickup, t_eff, u_from, offset)
         elif self.name == "mpc":
-            raw = self._mpc_command(now, pickup, t_eff, u_from)
+            raw = self._mpc_command(now, pickup, t_eff, u_from, offset)
         else:
             raw = self._place_command(t_eff, u_from)
+            raw = (raw[0] + offset[0], raw[1] + offset[1])
         self._watch_cycles(now, est_now)
-        offset = self._stuck_offset(now, est_now)
-        raw = (raw[0] + offset[0], raw[1] + offset[1])
         cmd = (min(self.max_tilt, max(-self.max_tilt, raw[0])), min(self.max_tilt, max(-self.max_tilt, raw[1])))
         if self._at_rest(now, est_now):
             # The ball sits (rolling resistance holds it) close enough to a fixed set-point: a
@@ -595,11 +600,12 @@ class StateFeedbackController:
             return (c * abs(vel[0]) / speed, c * abs(vel[1]) / speed)
         return (c / math.sqrt(2.0), c / math.sqrt(2.0))
 
-    def _lqr_command(self, pickup: float, t_eff: float, u_from: XY) -> XY:
+    def _lqr_command(self, pickup: float, t_eff: float, u_from: XY, offset: XY = (0.0, 0.0)) -> XY:
         st = self.estimator.predict(pickup, self.timeline)
         ref = self.setpoint.at(self._rel(pickup))
         model = self.design.model
         ff = self._ff_tilt(pickup + self.timing.latency_s + self.timing.period_s / 2.0, st.bias_mps2, st.vel_mps)
+        ff = (ff[0] + offset[0], ff[1] + offset[1])
         ff_prev = next((f for when, f in reversed(self._ff_by_pickup) if when < pickup - 1e-9), ff)
         past = self._past_targets(pickup, model.n_past, u_from)
         tilt_now = self.timeline.at(pickup)
@@ -629,7 +635,7 @@ class StateFeedbackController:
             del self._ff_by_pickup[:-3]
         return (cmd[0], cmd[1])
 
-    def _mpc_command(self, now: float, pickup: float, t_eff: float, u_from: XY) -> XY:
+    def _mpc_command(self, now: float, pickup: float, t_eff: float, u_from: XY, offset: XY = (0.0, 0.0)) -> XY:
         """The servo target for the plan of tilts at the end of each period (see __init__).
 
         The target acts from ``t_eff`` until the next frame's command takes effect: the first
@@ -643,6 +649,7 @@ class StateFeedbackController:
         st = self.estimator.predict(t_eff, self.timeline)
         ref = self.setpoint.at(self._rel(t_eff))
         ff = self._ff_tilt(t_eff + T / 2.0, st.bias_mps2, st.vel_mps)
+        ff = (ff[0] + offset[0], ff[1] + offset[1])
         decel = self._decel_shares(st.vel_mps)
         kap = self.estimator.gain_scale()      # as in _lqr_command
         cmd = []
