@@ -36,6 +36,23 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
                           cwd=cwd, env=env, timeout=timeout)
 
 
+def run_cli_with_hook(target: str, hook: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    """``urbop ARGS`` in a child Python in which the function ``target`` ("package.module.name",
+    looked up by the command when it gets there) first runs the statements ``hook`` (``os`` and
+    ``signal`` imported), then itself: a signal sent or an error raised there lands in that
+    window of the command every time."""
+    import textwrap
+
+    mod, name = target.rsplit(".", 1)
+    code = (f"import os, signal, sys\nimport {mod} as m\norig = m.{name}\n"
+            "def hooked(*a, **k):\n" + textwrap.indent(hook.strip(), "    ") + "\n    return orig(*a, **k)\n"
+            f"m.{name} = hooked\nfrom urbop.cli import main\nsys.exit(main({list(args)!r}))\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
 @pytest.fixture
 def cli():
     return run_cli

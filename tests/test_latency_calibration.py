@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import SRC
+from conftest import SRC, run_cli_with_hook
 
 from urbop.config import load_config
 from urbop.control.latency import estimate_arm_latency, estimate_camera_latency, read_latency_file
@@ -149,19 +149,7 @@ def test_a_ctrl_c_after_the_trials_waits_for_the_file(tmp_path):
     conf = tmp_path / "small.toml"
     conf.write_text(SMALL_CAMERA)
     out = tmp_path / "latency.toml"
-    code = ("import os, signal, sys\n"
-            "import urbop.commands.calibrate as c\n"
-            "orig = c._estimate\n"
-            "def estimate(*a):\n"
-            "    os.kill(os.getpid(), signal.SIGINT)\n"
-            "    return orig(*a)\n"
-            "c._estimate = estimate\n"
-            "from urbop.cli import main\n"
-            f"sys.exit(main(['calibrate', 'latency', '--sim', '--vurc', '--config', {str(conf)!r}, '--trials', '3', "
-            f"'--out', {str(out)!r}]))\n")
-    env = dict(os.environ, PYTHONPATH=str(SRC))
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
-                       stdin=subprocess.DEVNULL)
+    p = _calibrate_with_a_signal_from("urbop.commands.calibrate._estimate", signal.SIGINT, conf, out)
     assert p.returncode == 130, (p.stdout, p.stderr)
     assert "urbop calibrate latency: finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr
     assert "Traceback" not in p.stderr, p.stderr
@@ -177,22 +165,11 @@ def _calibrate_with_a_signal_from(where: str, sig: int, conf, out) -> subprocess
     """calibrate latency --sim --vurc in a child that sends itself ``sig`` from inside ``where``
     (a module attribute the command looks up when it gets there), so it lands in that window;
     the virtual controllers' pids at that moment go to ``out``.vurc."""
-    mod, name = where.rsplit(".", 1)
-    code = ("import os, signal, sys\n"
-            f"import {mod} as m\n"
-            f"orig = m.{name}\n"
-            "def hooked(*a, **k):\n"
-            "    from urbop.sim.vurc.launcher import _LIVE\n"
-            f"    open({str(out) + '.vurc'!r}, 'w').write(' '.join(str(v.pid) for v in _LIVE))\n"
-            f"    os.kill(os.getpid(), {int(sig)})\n"
-            "    return orig(*a, **k)\n"
-            f"m.{name} = hooked\n"
-            "from urbop.cli import main\n"
-            f"sys.exit(main(['calibrate', 'latency', '--sim', '--vurc', '--config', {str(conf)!r}, '--trials', '3', "
-            f"'--out', {str(out)!r}]))\n")
-    env = dict(os.environ, PYTHONPATH=str(SRC))
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
-                          stdin=subprocess.DEVNULL)
+    hook = ("from urbop.sim.vurc.launcher import _LIVE\n"
+            f"open({str(out) + '.vurc'!r}, 'w').write(' '.join(str(v.pid) for v in _LIVE))\n"
+            f"os.kill(os.getpid(), {int(sig)})")
+    return run_cli_with_hook(where, hook, "calibrate", "latency", "--sim", "--vurc", "--config", str(conf),
+                             "--trials", "3", "--out", str(out))
 
 
 @pytest.mark.realtime

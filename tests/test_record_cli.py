@@ -18,7 +18,7 @@ import pytest
 from urbop.cli import main
 from urbop.record.reader import open_record
 
-from conftest import SRC
+from conftest import SRC, run_cli_with_hook
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "sim-320x180"
@@ -268,18 +268,12 @@ def test_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path):
     the summary, so they land in that window every time): the run ends on the error, in one line
     with exit 1, not as "interrupted" (the held signal, delivered in a ``finally``, replaced it)."""
     (tmp_path / "small.toml").write_text(SMALL_TOML)
-    code = ("import os, signal, sys\n"
-            "import urbop.commands.run as r\n"
-            "from urbop.errors import RobotError\n"
-            "def summary(*a, **k):\n"
-            "    os.kill(os.getpid(), signal.SIGINT)\n"
-            "    raise RobotError('the summary could not be made (the test says so)')\n"
-            "r._summary = summary\n"
-            "from urbop.cli import main\n"
-            f"sys.exit(main(['run', '--sim', '--config', {str(tmp_path / 'small.toml')!r}, '--duration', '1', "
-            f"'--quiet', '--out', {str(tmp_path / 'out')!r}]))\n")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, PYTHONPATH=str(SRC)), stdin=subprocess.DEVNULL)
+    p = run_cli_with_hook("urbop.commands.run._summary",
+                          "from urbop.errors import RobotError\n"
+                          "os.kill(os.getpid(), signal.SIGINT)\n"
+                          "raise RobotError('the summary could not be made (the test says so)')",
+                          "run", "--sim", "--config", str(tmp_path / "small.toml"), "--duration", "1", "--quiet",
+                          "--out", str(tmp_path / "out"), timeout=120)
     assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
     assert "finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr, p.stderr
     assert p.stderr.strip().splitlines()[-1] == ("urbop run: error: the summary could not be made "

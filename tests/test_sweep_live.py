@@ -22,7 +22,7 @@ from urbop.config import load_config
 from urbop.sim.camera import SyntheticCamera, write_synthetic_calibration
 from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
 
-from conftest import SRC, run_cli
+from conftest import SRC, run_cli, run_cli_with_hook
 from test_run_sim import assert_poses_inside_envelope
 
 
@@ -46,6 +46,12 @@ def _small(tmp_path: Path) -> Path:
     f = tmp_path / "small.toml"
     f.write_text(SMALL)
     return f
+
+
+def _two_trials(tmp_path: Path, out: Path, duration_s: float) -> list[str]:
+    """``urbop sweep --sim`` arguments for two quiet trials (Kp 2.8 and 4.2) of ``duration_s``."""
+    return ["sweep", "--config", str(_small(tmp_path)), "--sim", "--quiet", "--set", "kp=2.8,4.2", "--set", "kd=3.7",
+            "--units", "paper", "--starts", "60,0", "--duration", f"{duration_s:g}", "--out", str(out)]
 
 
 def _sweep(tmp_path: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -127,9 +133,7 @@ def test_sweep_sim_ctrl_c_mid_trial_levels_stops_and_counts_no_row(tmp_path):
     out = tmp_path / "sw"
     cfg = load_config(_small(tmp_path))
     env = dict(os.environ, PYTHONPATH=str(SRC))
-    p = subprocess.Popen([sys.executable, "-m", "urbop", "sweep", "--config", str(_small(tmp_path)), "--sim",
-                          "--quiet", "--set", "kp=2.8,4.2", "--set", "kd=3.7", "--units", "paper",
-                          "--starts", "60,0", "--duration", "20", "--out", str(out)],
+    p = subprocess.Popen([sys.executable, "-m", "urbop", *_two_trials(tmp_path, out, 20)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     traj = out / "trials" / "0000" / "trajectory.csv"
     end = time.monotonic() + 120
@@ -153,9 +157,7 @@ def test_sweep_sim_ctrl_c_while_a_trials_outputs_are_written_keeps_the_trial(tmp
     finished, then the sweep stops (exit 130) without starting trial 2; --resume runs only that."""
     out = tmp_path / "sw"
     env = dict(os.environ, PYTHONPATH=str(SRC))
-    p = subprocess.Popen([sys.executable, "-m", "urbop", "sweep", "--config", str(_small(tmp_path)), "--sim",
-                          "--quiet", "--set", "kp=2.8,4.2", "--set", "kd=3.7", "--units", "paper",
-                          "--starts", "60,0", "--duration", "2", "--out", str(out)],
+    p = subprocess.Popen([sys.executable, "-m", "urbop", *_two_trials(tmp_path, out, 2)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     events = out / "trials" / "0000" / "events.jsonl"
     end = time.monotonic() + 120
@@ -181,20 +183,11 @@ def test_sweep_sim_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path)
     on the error, which it names with exit 1 and --resume, not as "interrupted" (the held signal
     was delivered over the returning error, whose message was lost)."""
     out = tmp_path / "sw"
-    code = ("import os, signal, sys\n"
-            "import urbop.commands.run as s\n"
-            "from urbop.errors import RobotError\n"
-            "def summary(*a, **k):\n"
-            "    os.kill(os.getpid(), signal.SIGINT)\n"
-            "    raise RobotError('summary.json could not be written (the test says so)')\n"
-            "s._summary = summary\n"
-            "from urbop.cli import main\n"
-            f"sys.exit(main(['sweep', '--config', {str(_small(tmp_path))!r}, '--sim', '--quiet', '--set', "
-            f"'kp=2.8,4.2', '--set', 'kd=3.7', '--units', 'paper', '--starts', '60,0', '--duration', '2', "
-            f"'--out', {str(out)!r}]))\n")
-    env = dict(os.environ, PYTHONPATH=str(SRC))
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=240,
-                       stdin=subprocess.DEVNULL)
+    p = run_cli_with_hook("urbop.commands.run._summary",
+                          "from urbop.errors import RobotError\n"
+                          "os.kill(os.getpid(), signal.SIGINT)\n"
+                          "raise RobotError('summary.json could not be written (the test says so)')",
+                          *_two_trials(tmp_path, out, 2))
     assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
     assert "urbop sweep: finishing the run's outputs first (Ctrl-C again to abandon them)" in p.stderr, p.stderr
     last = p.stderr.strip().splitlines()[-1]
