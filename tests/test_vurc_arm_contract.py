@@ -12,6 +12,7 @@ must not leak into the next test); each costs about a second.
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import numpy as np
@@ -164,8 +165,13 @@ def test_the_watchdog_stops_the_program_when_the_kicks_stop(rig):
         time.sleep(0.02)
     time.sleep(3.0 / WATCHDOG_HZ)            # no kick for three periods
     eventually(lambda: rig.arm.state().runtime_state != RUNTIME_PLAYING, what="watchdog stop")
-    with pytest.raises(RobotError, match="not running"):
+    with pytest.raises(RobotError, match="not running") as exc:
         rig.arm.servo(rig.home, 0.1, 0.1, 300.0)
+    if isinstance(rig, RealRig):
+        # the refusal says how long our side went without a kick: here the three periods
+        gap = float(re.search(r"longest gap between watchdog kicks was ([0-9.]+) s", str(exc.value)).group(1))
+        assert gap >= 3.0 / WATCHDOG_HZ
+        assert rig.arm.kick_report()["longest_gap_s"] < 1.0 / WATCHDOG_HZ   # the kicks handed over came on time
 
 
 def test_a_lost_controller_is_connection_lost(rig):

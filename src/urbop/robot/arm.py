@@ -229,10 +229,26 @@ class URRtdeArm:
         self._rpc_lock = threading.Lock()
         self._watchdog_on = False
         self._kick_pending = False
+        # When each kick went to the worker and how long its request took: after a watchdog
+        # stop this tells whose stall it was (our side not kicking, or the client not answering).
+        self._last_kick_s = math.nan
+        self.kick_gap_max_s = 0.0          # the longest time between two kicks handed to the worker
+        self.kick_gap_end_s = math.nan     # when that gap ended (monotonic)
+        self.kick_call_max_s = 0.0         # the longest round trip of a request carrying a kick
         self.program_stopped: bool | None = None   # after a lost connection: did the dashboard stop it?
         self.program_report = ""                  # what that stop did, for the final message
         self.reconnects = 0                       # ur_rtde's own reconnects seen (watchdog set again each time)
         self._control_started = False
+
+    @classmethod
+    def from_config(cls, host: str, cfg, *, control: bool = True,
+                    log_path: str | os.PathLike | None = None) -> "URRtdeArm":
+        """The arm as ``urbop run`` makes it from a config: its rate, watchdog, connect timeout
+        and the client's real-time priority (tests and experiments make it here too, so what
+        they run is what a user runs)."""
+        r = cfg.robot
+        return cls(host, r.rtde_frequency_hz, control=control, watchdog_hz=r.watchdog_hz,
+                   connect_timeout_s=r.connect_timeout_s, rt_priority=r.rt_priority, log_path=log_path)
 
     # -- the worker process -------------------------------------------------------------------
     def _spawn(self) -> None:
@@ -290,11 +306,16 @@ class URRtdeArm:
             timeout = self.call_timeout_s if timeout_s is None else timeout_s
             try:
                 kick, self._kick_pending = self._kick_pending, False
+                t_send = time.monotonic()
+                if kick:
+                    self._note_kick(t_send)
                 self._conn.send((op, args, kick))
                 if not self._conn.poll(timeout):
                     self._kill(f"it did not answer {op} within {timeout:g} s")
                     raise ConnectionLostError(f"lost the connection to the robot controller ({self._dead})")
                 reply = self._conn.recv()
+                if kick:
+                    self.kick_call_max_s = max(self.kick_call_max_s, time.monotonic() - t_send)
             except (EOFError, OSError):
                 self._kill(self._dead or self._gone())
                 raise ConnectionLostError(f"lost the connection to the robot controller ({self._dead})") from None
@@ -403,8 +424,14 @@ class URRtdeArm:
             # program is not running because the connection was lost.
             return ConnectionLostError(f"lost the connection to the robot controller (ur_rtde reconnected by "
                                        f"itself and stopped the running control program; {command} refused)")
+        kicks = ""
+        if self._watchdog_on and math.isfinite(self._last_kick_s):
+            # The gap still open counts: the streamer sends a tick's command before its kick.
+            gap = max(self.kick_gap_max_s, time.monotonic() - self._last_kick_s)
+            kicks = (f"; our longest gap between watchdog kicks was {gap:.3f} s, the longest "
+                     f"request carrying one {self.kick_call_max_s:.3f} s")
         return RobotError(f"the robot refused {command}: its control program is not running "
-                          "(stopped by the watchdog, a fault, or from the pendant)")
+                          f"(stopped by the watchdog, a fault, or from the pendant{kicks})")
 
     def _client_reconnected(self) -> bool:
         """Whether ur_rtde said it lost and re-made its connection (its own words, in the
@@ -443,6 +470,18 @@ class URRtdeArm:
             if not self._call("set_watchdog", float(self.watchdog_hz)):
                 raise RobotError("the robot refused setWatchdog")
             self._watchdog_on = True
+
+    def _note_kick(self, now: float) -> None:
+        if math.isfinite(self._last_kick_s) and now - self._last_kick_s > self.kick_gap_max_s:
+            self.kick_gap_max_s = now - self._last_kick_s
+            self.kick_gap_end_s = now
+        self._last_kick_s = now
+
+    def kick_report(self) -> dict:
+        """How the watchdog was kicked (for the run's summary, and a watchdog stop's message)."""
+        return {"watchdog_hz": self.watchdog_hz if self._watchdog_on else 0.0,
+                "longest_gap_s": round(self.kick_gap_max_s, 4),
+                "longest_request_s": round(self.kick_call_max_s, 4)}
 
     def kick_watchdog(self) -> None:
         """Kick the RTDE watchdog. The kick rides along with the next request (the streamer reads

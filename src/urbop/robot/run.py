@@ -467,6 +467,7 @@ def run_loop(cfg: Config, *, source: FrameSource, arm: Arm, geometry: PlateGeome
                            "program_stopped": getattr(arm, "program_stopped", None),
                            "program": getattr(arm, "program_report", ""),
                            "reconnects": getattr(arm, "reconnects", 0),
+                           "watchdog_kicks": arm.kick_report() if hasattr(arm, "kick_report") else None,
                            "joint_limited": streamer.joint_limited, "joint_unchecked": streamer.joint_unchecked,
                            "max_joint_speed_ratio": streamer.max_joint_ratio}
         result.envelope = {"rejected": envelope.rejected, "limited": envelope.limited,
