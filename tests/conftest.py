@@ -143,3 +143,15 @@ def controller_log(vurc, n: int = 12) -> str:
     except Exception as exc:  # noqa: BLE001 - a failure message must not fail
         return f"(controller log not available: {exc})"
     return "controller log:\n" + "\n".join(f"  {t:.3f} {text}" for t, text in entries)
+
+
+def product_twin(**kw):
+    """A virtual controller for an in-process live run, started as ``run --sim`` starts its own
+    (SCHED_FIFO 30 where permitted, else normal priority). With the arm made by
+    ``URRtdeArm.from_config`` (its client's relay thread at [robot] rt_priority) the run has the
+    priorities a user's run has. A CI run with this twin and the arm's client both at normal
+    priority (the loop and streamer threads raised) once saw the client send no watchdog kick
+    for 0.5 s, and the twin stopped the program."""
+    from urbop.sim.vurc.launcher import TWIN_RT_PRIORITY, VurcProcess
+
+    return VurcProcess(host="auto", rt_priority=TWIN_RT_PRIORITY, rt_if_permitted=True, **kw)

@@ -34,13 +34,12 @@ from urbop.vision.calibration import load_calibration, load_hsv
 from urbop.vision.detector import BallDetector, DetectorConfig
 from urbop.vision.sources import CameraSource, CaptureClock, PacedSource, open_live_source, open_source
 
-from conftest import SRC, controller_log
+from conftest import SRC, controller_log, product_twin
 
-# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
-# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
-# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
-# the program. That was the garbage collector of the pytest process holding the interpreter
-# lock, not the twin's priority (run_loop now collects and freezes the heap first: freeze_heap).
+# The in-process runs below have the priorities of a user's run (conftest.product_twin and
+# URRtdeArm.from_config): the twin at SCHED_FIFO 30, the client's relay thread, the streamer
+# and the loop as [robot] asks, where permitted. The pytest process's garbage collector once held
+# the interpreter lock 0.5 s in such a run: run_loop collects and freezes the heap first (freeze_heap).
 
 # A 640x360 camera with the first-session envelope (3 deg, 20 deg/s).
 SMALL = ("[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
@@ -73,7 +72,7 @@ def rig(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto", pstop_unlock_delay_s=0.0) as v:
+    with product_twin(pstop_unlock_delay_s=0.0) as v:
         yield v
 
 
@@ -251,7 +250,7 @@ def _live_loop(vurc, rig, source, duration_s: float = 1.2):
     cfg = rig["cfg"]
     cal, hsv = load_calibration(rig["cal"]), load_hsv(rig["hsv"])
     vurc.faults.home()
-    arm = URRtdeArm(vurc.host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
+    arm = URRtdeArm.from_config(vurc.host, cfg)     # as `urbop run` makes it
     arm.open()
     report = run_preflight(arm, cfg)
     assert report.ok, [c.line() for c in report.failed]

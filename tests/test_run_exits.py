@@ -31,15 +31,14 @@ from urbop.robot.safety import inclination_rad
 from urbop.sim.vurc.faults import FaultClient
 from urbop.sim.vurc.launcher import VurcProcess, fifo_permitted, free_host
 
-from conftest import SRC, controller_log, small_camera_overrides
+from conftest import SRC, controller_log, product_twin, small_camera_overrides
 from test_robot_run import rig_setup
 from test_run_sim import rig_parts, rows, start_run, wait_for_rows
 
-# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
-# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
-# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
-# the program. That was the garbage collector of the pytest process holding the interpreter
-# lock, not the twin's priority (run_loop now collects and freezes the heap first: freeze_heap).
+# The in-process runs below have the priorities of a user's run (conftest.product_twin and
+# URRtdeArm.from_config): the twin at SCHED_FIFO 30, the client's relay thread, the streamer
+# and the loop as [robot] asks, where permitted. The pytest process's garbage collector once held
+# the interpreter lock 0.5 s in such a run: run_loop collects and freezes the heap first (freeze_heap).
 FIFO = fifo_permitted()
 
 LEVEL_DEG = 0.5          # issue 18: every exit with a reachable arm within 0.5 deg of level
@@ -85,7 +84,7 @@ def envelope_figures(out: Path) -> tuple[float, float]:
 
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto") as v:
+    with product_twin() as v:
         yield v
 
 

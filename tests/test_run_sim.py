@@ -29,14 +29,13 @@ from urbop.sim.vurc.faults import FaultClient
 from urbop.sim.vurc.launcher import VurcProcess, fifo_permitted, free_host
 from urbop.vision.detector import BallDetector, DetectorConfig
 
-from conftest import SRC, controller_log, small_camera_overrides
+from conftest import SRC, controller_log, product_twin, small_camera_overrides
 from test_robot_run import GarbageDetector
 
-# The in-process runs below keep their twin (and their arm's ur_rtde worker) at normal priority;
-# run --sim gives its own twin SCHED_FIFO 30. Under SCHED_FIFO, in full suites an in-process run
-# (its loop in the pytest process) went 0.5 s without a command and the twin's watchdog stopped
-# the program. That was the garbage collector of the pytest process holding the interpreter
-# lock, not the twin's priority (run_loop now collects and freezes the heap first: freeze_heap).
+# The in-process runs below have the priorities of a user's run (conftest.product_twin and
+# URRtdeArm.from_config): the twin at SCHED_FIFO 30, the client's relay thread, the streamer
+# and the loop as [robot] asks, where permitted. The pytest process's garbage collector once held
+# the interpreter lock 0.5 s in such a run: run_loop collects and freezes the heap first (freeze_heap).
 FIFO = fifo_permitted()
 
 SMALL = "[camera]\nwidth_px = 640\nheight_px = 360\nfx_px = 466.67\nfy_px = 466.67\n"
@@ -222,7 +221,7 @@ def test_a_signal_mid_run_stops_the_arm_and_leaves_the_outputs_complete(tmp_path
 # -- in-process runs against one virtual controller ------------------------------------------
 @pytest.fixture(scope="module")
 def vurc():
-    with VurcProcess(host="auto") as v:
+    with product_twin() as v:
         yield v
 
 
@@ -232,7 +231,7 @@ def rig_parts(cfg, host: str):
     in-process ur_rtde interface: destroying one holds the interpreter lock for 0.5 s (its
     destructor's fixed wait), and collected as garbage during a later in-process run it once
     silenced that run's streamer long enough for the robot's watchdog to stop it."""
-    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz)
+    arm = URRtdeArm.from_config(host, cfg)     # as `urbop run` makes it
     arm.connect()
     recv = ArmPoseReader(host, cfg.robot.rtde_frequency_hz)
     geom = home_geometry(cfg, arm.state().tcp_pose)

@@ -436,9 +436,8 @@ def _make_arm(host: str, cfg: Config, args: argparse.Namespace, out: Path | None
     to OUT/ur_rtde.log, so the terminal keeps urbop's own one-line messages)."""
     from urbop.robot.arm import URRtdeArm
 
-    return URRtdeArm(host, cfg.robot.rtde_frequency_hz, control=not args.dry_run, watchdog_hz=cfg.robot.watchdog_hz,
-                     connect_timeout_s=cfg.robot.connect_timeout_s, rt_priority=cfg.robot.rt_priority,
-                     log_path=out / "ur_rtde.log" if out is not None else None)
+    return URRtdeArm.from_config(host, cfg, control=not args.dry_run,
+                                 log_path=out / "ur_rtde.log" if out is not None else None)
 
 
 def _connect_and_check(arm, cfg: Config):

@@ -59,8 +59,7 @@ def live_servo_run(cfg: Config, host: str, sequence: list[XY], fps: float = 30.0
 
     if cfg.actuator.mode != "servo":
         raise ValueError("the servo comparison needs actuator.mode = 'servo'")
-    arm = URRtdeArm(host, cfg.robot.rtde_frequency_hz, watchdog_hz=cfg.robot.watchdog_hz,
-                    rt_priority=cfg.robot.rt_priority)          # as `urbop run` makes it
+    arm = URRtdeArm.from_config(host, cfg)          # as `urbop run` makes it
     arm.connect()
     ticks = []
     try:
