@@ -126,9 +126,10 @@ def test_ctrl_c_during_the_calibration_levels_stops_and_writes_nothing(tmp_path)
                              str(conf), "--trials", "8", "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     try:
-        line = proc.stdout.readline()          # printed once connected is near; the steps follow
+        line = proc.stdout.readline()          # printed before connecting; the steps follow
         assert "trials of 3 deg steps" in line, line
-        time.sleep(5.0)
+        line = proc.stdout.readline()          # the first trial is done: the loop is running
+        assert "trial 1 of 8 done" in line, (line, proc.communicate())
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)
