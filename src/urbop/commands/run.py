@@ -55,17 +55,12 @@ OUTPUTS = ("summary.json", "trajectory.csv", "ticks.csv", "events.jsonl", "traje
            "controller_log.txt")
 
 
-_OUTPUTS_HELD = None
-
-
 def _outputs_held():
-    """The command's :class:`~urbop.robot.run.SignalsHeld`, made on first use (robot.run is
-    not imported for ``urbop --help``)."""
-    global _OUTPUTS_HELD
-    if _OUTPUTS_HELD is None:
-        from urbop.robot.run import SignalsHeld
-        _OUTPUTS_HELD = SignalsHeld("urbop run")
-    return _OUTPUTS_HELD
+    """The command's :class:`~urbop.robot.run.SignalsHeld` (robot.run is not imported for
+    ``urbop --help``)."""
+    from urbop.robot.run import command_signals_held
+
+    return command_signals_held("urbop run")
 
 
 def run(args: argparse.Namespace) -> int:

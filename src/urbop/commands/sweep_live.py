@@ -189,18 +189,13 @@ class _Rig:
         return (0.0, 0.0) if g is None else g.tilt_of_tcp_pose(self.recv.pose())
 
 
-_OUTPUTS_HELD = None
-
-
 def _outputs_held():
     """The live sweep's :class:`~urbop.robot.run.SignalsHeld`: a Ctrl-C or SIGTERM that comes
     after a trial's loop has ended waits until the trial's files and its row in results.csv are
     written (a finished trial is kept), then stops the sweep; a second one abandons them."""
-    global _OUTPUTS_HELD
-    if _OUTPUTS_HELD is None:
-        from urbop.robot.run import SignalsHeld
-        _OUTPUTS_HELD = SignalsHeld("urbop sweep")
-    return _OUTPUTS_HELD
+    from urbop.robot.run import command_signals_held
+
+    return command_signals_held("urbop sweep")
 
 
 def _trial_line(plan, trial, n: int, total: int) -> str:

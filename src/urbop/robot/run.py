@@ -231,6 +231,17 @@ class SignalsHeld:
             signal.raise_signal(sig)
 
 
+_HELD: dict[str, SignalsHeld] = {}
+
+
+def command_signals_held(prog: str) -> SignalsHeld:
+    """The one :class:`SignalsHeld` of a command (``prog``: its name, as its lines say it), made
+    on first use: the command's loop hands over to it and its ``finally`` releases the same one."""
+    if prog not in _HELD:
+        _HELD[prog] = SignalsHeld(prog)
+    return _HELD[prog]
+
+
 def install_sigterm() -> Callable[[], None]:
     """Turn SIGTERM into :class:`Terminated` in the main thread; returns a restore function."""
     if threading.current_thread() is not threading.main_thread():
