@@ -52,16 +52,17 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
-def browser_executable(chromium: str, nice: int, tmp: str, as_user: bool = False) -> str:
+def browser_executable(chromium: str, nice: int, tmp: str, as_user: bool = False, cpus: str = "") -> str:
     """``chromium`` itself, or a wrapper in ``tmp`` that execs it under ``nice -n NICE`` and/or
     (``as_user``) without CAP_SYS_NICE. Run by root, chromium raises its display threads (its
     main and IO threads, the GPU process's compositor, each renderer's compositor) to nice -8;
     started by a user without that capability, as a person's browser is, it cannot, and they stay
-    at the nice it was started with."""
-    if nice <= 0 and not as_user:
+    at the nice it was started with. ``cpus``: a taskset CPU list the browser is confined to."""
+    if nice <= 0 and not as_user and not cpus:
         return chromium
-    wrapper = Path(tmp) / f"chromium-nice{nice}{'-user' if as_user else ''}"
-    pre = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " if as_user else ""
+    wrapper = Path(tmp) / f"chromium-nice{nice}{'-user' if as_user else ''}{'-cpu' + cpus if cpus else ''}"
+    pre = f"taskset -c {cpus} " if cpus else ""
+    pre += "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " if as_user else ""
     pre += f"nice -n {int(nice)} " if nice > 0 else ""
     wrapper.write_text(f'#!/bin/sh\nexec {pre}{chromium} "$@"\n')
     wrapper.chmod(0o755)
@@ -271,7 +272,7 @@ def make_rig(tmp: str, config: str | None, duration: float) -> dict:
     return {"video": video, "cal": Path(cal), "hsv": Path(hsv), "vurc": vurc}
 
 
-CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user))
+CONDITIONS = {   # key: (label, page: None / "socket" / (nice, as_user[, taskset cpus]))
     "none": ("without a page", None),
     "socket": ("socket client", "socket"),
     "root": ("Chromium, root", (0, False)),
@@ -296,6 +297,9 @@ CONDITIONS.update({"socket-bnormal": ("socket client, bridge at normal schedulin
                    "user-bnormal": ("Chromium as a user, bridge at normal scheduling", (0, True))})
 CONDITION_ENV_EXP = {"socket-bnormal": {"URBOP_VIEW_BRIDGE_RT_PRIORITY": "0"},
                      "user-bnormal": {"URBOP_VIEW_BRIDGE_RT_PRIORITY": "0"}}
+# The browser confined to one of the two CPUs (taskset): whether its cost is its sharing a core
+# with the loop (its caches, its context switches) or what every core shares (L3, memory).
+CONDITIONS.update({"user-cpu0": ("Chromium as a user, on CPU 0 only", (0, True, "0"))})
 CONDITIONS.update({"memhog": ("no page, a memory-streaming program 0.25 cores", None),
                    "cpuhog": ("no page, a computing program 0.25 cores", None)})
 HOG_CODE = {
@@ -344,7 +348,7 @@ def main() -> None:
             elif isinstance(spec, tuple):
                 udds[k] = tempfile.mkdtemp(dir=tmp)
                 ctx = pw.chromium.launch_persistent_context(
-                    udds[k], executable_path=browser_executable(chromium, spec[0], tmp, spec[1]),
+                    udds[k], executable_path=browser_executable(chromium, spec[0], tmp, spec[1], *spec[2:]),
                     args=CHROMIUM_ARGS, headless=True, viewport={"width": 1400, "height": 1000})
                 ctxs.append(ctx)
                 pages[k] = ctx.new_page()
