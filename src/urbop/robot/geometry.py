@@ -26,13 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from urbop.robot.rotation import matrix_to_rotvec, rotvec_to_matrix
+
 Pose6 = np.ndarray   # shape (6,): x, y, z (m), rx, ry, rz (rotation vector, rad), base frame
 
 
 def pose_to_matrix(pose: Pose6 | list[float]) -> np.ndarray:
     p = np.asarray(pose, dtype=np.float64).reshape(6)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(p[3:]).as_matrix()
+    T[:3, :3] = rotvec_to_matrix(p[3:])
     T[:3, 3] = p[:3]
     return T
 
@@ -40,7 +42,7 @@ def pose_to_matrix(pose: Pose6 | list[float]) -> np.ndarray:
 def matrix_to_pose(T: np.ndarray) -> Pose6:
     out = np.empty(6)
     out[:3] = T[:3, 3]
-    out[3:] = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    out[3:] = matrix_to_rotvec(T[:3, :3])
     return out
 
 
@@ -64,7 +66,7 @@ def tilt_rotation(tilt_x: float, tilt_y: float) -> np.ndarray:
     s = math.sqrt(s2)
     axis = np.array([-sy / s, sx / s, 0.0])      # along e_z x n
     angle = math.atan2(s, math.sqrt(1.0 - s2))   # atan2, not acos: exact for tiny tilts
-    return Rotation.from_rotvec(axis * angle).as_matrix()
+    return rotvec_to_matrix(axis * angle)
 
 
 def tilt_of_rotation(R_home_plate: np.ndarray) -> tuple[float, float]:
@@ -116,7 +118,12 @@ class PlateGeometry:
 
     @property
     def home_tcp_pose(self) -> Pose6:
-        return self.tcp_pose(0.0, 0.0)
+        home = self.__dict__.get("_home_tcp_pose")
+        if home is None:             # the streamer asks every tick: made once (the geometry is frozen)
+            home = self.tcp_pose(0.0, 0.0)
+            home.setflags(write=False)
+            object.__setattr__(self, "_home_tcp_pose", home)
+        return home
 
     # -- inverse: pose -> tilt ------------------------------------------------------------
     def tilt_of_tcp_pose(self, pose: Pose6 | list[float]) -> tuple[float, float]:

@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from urbop.robot.rotation import matrix_to_rotvec, rotvec_to_matrix
 
 # Universal Robots' DH parameters of the UR3e (standard DH: Rz(q) Tz(d) Tx(a) Rx(alpha)).
 UR3E_D = (0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921)
@@ -43,10 +44,14 @@ def jacobian_at_point(q_rad: np.ndarray, point_m: np.ndarray) -> np.ndarray:
     """6x6 geometric Jacobian (rows: linear velocity of ``point_m`` (base frame), angular velocity)."""
     T = frames(q_rad)
     J = np.empty((6, 6))
+    px, py, pz = float(point_m[0]), float(point_m[1]), float(point_m[2])
     for i in range(6):
-        z, o = T[i][:3, 2], T[i][:3, 3]
-        J[:3, i] = np.cross(z, point_m - o)
-        J[3:, i] = z
+        Ti = T[i]
+        zx, zy, zz = float(Ti[0, 2]), float(Ti[1, 2]), float(Ti[2, 2])
+        dx, dy, dz = px - float(Ti[0, 3]), py - float(Ti[1, 3]), pz - float(Ti[2, 3])
+        # z x (point - origin), written out: np.cross costs ~15 us a call (every streamer tick)
+        J[0, i], J[1, i], J[2, i] = zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx
+        J[3, i], J[4, i], J[5, i] = zx, zy, zz
     return J
 
 
@@ -61,7 +66,7 @@ def joint_speeds(q_rad: np.ndarray, pose_from: np.ndarray, pose_to: np.ndarray, 
     J = jacobian_at_point(q, a[:3])
     if np.linalg.svd(J, compute_uv=False)[-1] < SINGULAR_SIGMA:
         return None
-    w = (Rotation.from_rotvec(b[3:]) * Rotation.from_rotvec(a[3:]).inv()).as_rotvec()
+    w = matrix_to_rotvec(rotvec_to_matrix(b[3:]) @ rotvec_to_matrix(a[3:]).T)
     twist = np.concatenate([b[:3] - a[:3], w]) / dt_s
     return np.linalg.solve(J, twist)
 

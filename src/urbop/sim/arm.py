@@ -17,10 +17,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from urbop.errors import ConnectionLostError, RobotError
 from urbop.robot.arm import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_NORMAL, SAFETY_REDUCED, ArmState
+from urbop.robot.rotation import matrix_to_rotvec, rotvec_to_matrix
 
 RUNTIME_STOPPED = 1
 # The virtual controller's default safety boundary for the TCP (base frame, m) and a reach
@@ -69,11 +69,11 @@ class SimArm:
         f = min(1.0, max(0.0, (t - self._t0) / self._dur))
         # Position linearly, orientation along the shortest rotation (rotation vectors near
         # pi have two spellings; interpolating their components would swing the tool around).
-        r0 = Rotation.from_rotvec(self._from[3:])
-        rel = (r0.inv() * Rotation.from_rotvec(self._to[3:])).as_rotvec()
+        r0 = rotvec_to_matrix(self._from[3:])
+        rel = matrix_to_rotvec(r0.T @ rotvec_to_matrix(self._to[3:]))
         out = np.empty(6)
         out[:3] = self._from[:3] + (self._to[:3] - self._from[:3]) * f
-        out[3:] = (r0 * Rotation.from_rotvec(rel * f)).as_rotvec()
+        out[3:] = matrix_to_rotvec(r0 @ rotvec_to_matrix(rel * f))
         return out
 
     def _check_reachable(self) -> None:
