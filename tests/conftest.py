@@ -9,8 +9,14 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import settings as hypothesis_settings
 
 from urbop.config import Config, load_config
+
+# Property tests: in CI the same examples every run (derandomized, seeded by each test's name), so
+# that a landing never fails on a case a random draw found that day; at a desk a fresh draw each
+# run, to go on finding them (a found case becomes an @example).
+hypothesis_settings.register_profile("ci", derandomize=True, database=None)
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 ROOT = SRC.parent
@@ -69,6 +75,10 @@ def footage_candidates() -> list[Path]:
 
 def in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+if in_ci():
+    hypothesis_settings.load_profile("ci")
 
 
 def find_footage() -> Path | None:

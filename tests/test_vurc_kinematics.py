@@ -89,6 +89,9 @@ def test_every_inverse_solution_reaches_the_pose_and_the_original_is_among_them(
 
 @settings(max_examples=100, deadline=None)
 @given(angles, st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6))
+# near the shoulder singularity (Jacobian sigma_min 1.5e-4) the other shoulder solution is 0.006 rad
+# from q and nearer to q_near: found by hypothesis
+@example([0.0, 2.21875, -2.640625, 2.96875, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.03125])
 def test_ik_picks_the_solution_nearest_qnear(q, dq):
     if abs(math.sin(q[4])) < 0.05:
         return                                    # wrist singularity: q6 not unique
@@ -103,7 +106,11 @@ def test_ik_picks_the_solution_nearest_qnear(q, dq):
     def dist(a):
         return math.sqrt(sum(math.remainder(x - y, 2 * math.pi) ** 2 for x, y in zip(a, near)))
     assert dist(sol) <= dist(q) + 1e-6
-    if abs(math.sin(q[2])) > 0.1:
+    # And it is q itself unless another solution is as near (the other elbow near q3 ~ 0, the
+    # other shoulder near the shoulder singularity, where the two come within a few mrad).
+    others = [s for s in kin.ik_flange_all(kin.fk_flange(q), near[5])
+              if max(abs(math.remainder(a - b, 2 * math.pi)) for a, b in zip(s, q)) > 1e-5]
+    if abs(math.sin(q[2])) > 0.1 and all(dist(s) > dist(q) + 1e-6 for s in others):
         assert sol == pytest.approx(q, abs=1e-6)
 
 
