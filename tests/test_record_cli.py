@@ -279,6 +279,8 @@ def test_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path):
     assert p.stderr.strip().splitlines()[-1] == ("urbop run: error: the summary could not be made "
                                                  "(the test says so)"), p.stderr
     assert "interrupted" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert ("urbop run: the Ctrl-C that came while the outputs were written is not acted on: "
+            "the command ends on its error") in p.stderr, p.stderr
 
 
 @pytest.mark.slow

@@ -193,6 +193,9 @@ def test_sweep_sim_an_error_while_a_ctrl_c_is_held_is_the_one_reported(tmp_path)
     last = p.stderr.strip().splitlines()[-1]
     assert "summary.json could not be written (the test says so)" in last and "--resume" in last, p.stderr
     assert "interrupted" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+    # the Ctrl-C is not dropped in silence: the line says it came and why it does nothing more
+    assert ("urbop sweep: the Ctrl-C that came while the outputs were written is not acted on: "
+            "the command ends on its error") in p.stderr, p.stderr
     assert not (out / "trials" / "0001").exists()            # the sweep stopped at the error
     assert json.loads((out / "summary.json").read_text())["finished"] == 0
 

@@ -205,7 +205,7 @@ class SignalsHeld:
                 again = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
                 sys.stderr.write(f"{self.prog}: finishing the run's outputs first ({again} again to abandon them)\n")
                 return
-            self.release(deliver=False)
+            self.release(deliver=False, say=False)
             raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
 
         replaced = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -216,10 +216,11 @@ class SignalsHeld:
                 signal.signal(sig, h)
         self._restore = restore
 
-    def release(self, deliver: bool | None = None) -> None:
+    def release(self, deliver: bool | None = None, say: bool = True) -> None:
         """Restore the handlers; deliver the held signal again if ``deliver`` (None: unless an
         exception is on its way out, in a ``finally``: the error is what ends the command then,
-        and its message must not be replaced by "interrupted")."""
+        and its message must not be replaced by "interrupted"; a signal not delivered is said,
+        unless ``say`` is False)."""
         if self._restore is None:
             return
         self._restore()
@@ -227,8 +228,15 @@ class SignalsHeld:
         sig, self.received = self.received, None
         if deliver is None:
             deliver = sys.exc_info()[1] is None
-        if deliver and sig is not None:
+        if sig is None:
+            return
+        if deliver:
             signal.raise_signal(sig)
+        elif say:
+            # Said, not dropped in silence: the person pressed it, and sees why nothing more came of it.
+            name = "Ctrl-C" if sig == signal.SIGINT else "SIGTERM"
+            sys.stderr.write(f"{self.prog}: the {name} that came while the outputs were written is not acted on: "
+                             "the command ends on its error\n")
 
 
 _HELD: dict[str, SignalsHeld] = {}
