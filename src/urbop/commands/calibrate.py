@@ -459,12 +459,13 @@ def _latency_live_held(cfg, args: argparse.Namespace, held) -> int:
         geom = _connect_and_check(arm, cfg)
         geom_box["geom"] = geom
 
-        said = [0]
+        said = 0
 
         def stop_check() -> str:
-            if len(exp.windows) > said[0]:            # progress: a line per finished trial
-                said[0] = len(exp.windows)
-                print(f"  trial {said[0]} of {args.trials} done", flush=True)
+            nonlocal said
+            if len(exp.windows) > said:            # progress: a line per finished trial
+                said = len(exp.windows)
+                print(f"  trial {said} of {args.trials} done", flush=True)
             if extra_stop is not None:
                 why = extra_stop()
                 if why:

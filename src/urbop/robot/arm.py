@@ -233,7 +233,6 @@ class URRtdeArm:
         # stop this tells whose stall it was (our side not kicking, or the client not answering).
         self._last_kick_s = math.nan
         self.kick_gap_max_s = 0.0          # the longest time between two kicks handed to the worker
-        self.kick_gap_end_s = math.nan     # when that gap ended (monotonic)
         self.kick_call_max_s = 0.0         # the longest round trip of a request carrying a kick
         self.program_stopped: bool | None = None   # after a lost connection: did the dashboard stop it?
         self.program_report = ""                  # what that stop did, for the final message
@@ -474,7 +473,6 @@ class URRtdeArm:
     def _note_kick(self, now: float) -> None:
         if math.isfinite(self._last_kick_s) and now - self._last_kick_s > self.kick_gap_max_s:
             self.kick_gap_max_s = now - self._last_kick_s
-            self.kick_gap_end_s = now
         self._last_kick_s = now
 
     def kick_report(self) -> dict:

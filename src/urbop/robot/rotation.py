@@ -1,9 +1,9 @@
 """Rotation vectors (UR's ``rx, ry, rz``) to and from 3x3 matrices, without scipy.
 
 The streamer turns a tilt into a pose, checks it and reads the arm's pose back as a tilt on
-every tick (125 Hz in servo mode); ``scipy.spatial.transform.Rotation`` took most of that tick's
-time for four conversions of one rotation each (its array-API layer costs tens of microseconds
-per call, whatever the size). These are the same conversions in plain arithmetic, with scipy's
+every tick (125 Hz in servo mode), a few conversions of one rotation each; through
+``scipy.spatial.transform.Rotation`` each cost 16-57 us (its array-API layer, whatever the size),
+here 2.6-3.8 us (``benchmarks/streamer.py``). These are the same conversions in plain arithmetic, with scipy's
 conventions: the angle of a rotation vector is in [0, pi] (the quaternion's scalar part made
 non-negative), exact near 0 and near pi. ``tests/test_rotation.py`` holds them to scipy.
 """
